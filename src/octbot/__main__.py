@@ -1,0 +1,3 @@
+from octbot.cli import main
+
+raise SystemExit(main())

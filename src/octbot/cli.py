@@ -1,0 +1,139 @@
+"""The command line: serve · experiment · bench.
+
+Errors are one clear line on stderr and a non-zero exit (2 for bad input, 1 for a failure)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from octbot import config as config_mod
+from octbot.config import MODES, ConfigError
+
+
+def _load(args: argparse.Namespace, overrides: dict | None = None) -> config_mod.Config:  # type: ignore[type-arg]
+    return config_mod.load(getattr(args, "config", None), overrides)
+
+
+# ---------------------------------------------------------------------------------------- serve
+async def _serve(cfg: config_mod.Config, headless: bool, duration: float | None) -> int:
+    from octbot.clock import PreciseClock
+    from octbot.daemon import Daemon
+
+    clock = PreciseClock()
+    daemon = Daemon(cfg, clock, out=sys.stdout)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, daemon.stopping.set)
+    where = "headless" if headless else "console not built yet (status lines only)"
+    print(
+        f"octbot serve: {cfg.source} rig, mode={cfg.control.mode}, "
+        f"{'armed' if cfg.control.auto_arm else 'disarmed'}, {where}",
+        flush=True,
+    )
+    try:
+        code = await daemon.run(duration)
+    finally:
+        clock.close()
+    print(f"octbot serve: stopped after {daemon.loop.stats.cycles} cycles, "
+          f"{daemon.loop.stats.missed} missed", flush=True)
+    return code
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    overrides: dict = {}  # type: ignore[type-arg]
+    if args.host is not None or args.port is not None:
+        overrides["daemon"] = {}
+        if args.host is not None:
+            overrides["daemon"]["host"] = args.host
+        if args.port is not None:
+            overrides["daemon"]["port"] = args.port
+    cfg = _load(args, overrides)
+    if args.record:
+        raise ConfigError("--record needs the recorder, which is not built yet")
+    if args.duration is not None and args.duration <= 0:
+        raise ConfigError("--duration must be positive")
+    return asyncio.run(_serve(cfg, args.headless, args.duration))
+
+
+# ----------------------------------------------------------------------------------- experiment
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from octbot.experiments import runner
+
+    overrides: dict = {}  # type: ignore[type-arg]
+    if args.seed is not None:
+        overrides["sim"] = {"seed": args.seed}
+    cfg = _load(args, overrides)
+    mode = args.mode or cfg.control.mode
+    out = Path(args.out or f"out/{args.name}-{mode.replace('+', '_')}")
+    metrics = runner.run(args.name, cfg, mode=mode, out_dir=out, profile=args.profile)
+    print(json.dumps(metrics))
+    print(f"wrote {out / 'metrics.json'}", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- bench
+def cmd_bench(args: argparse.Namespace) -> int:
+    from octbot.bench import loop as bench_loop
+
+    cfg = _load(args)
+    match args.name:
+        case "loop":
+            result = bench_loop.run(cfg, seconds=args.seconds)
+        case _:
+            raise ConfigError(f"unknown benchmark {args.name!r} (available: loop)")
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>16}: {v}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="octbot", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="run the daemon (the built-in simulated rig by default)")
+    s.add_argument("--config", type=Path, help="TOML config laid over the built-in simulated rig")
+    s.add_argument("--host", help="console address (default 127.0.0.1)")
+    s.add_argument("--port", type=int, help="console port (default 8080)")
+    s.add_argument("--headless", action="store_true", help="no console; a status line per second")
+    s.add_argument("--record", type=Path, help="record the session into this folder")
+    s.add_argument("--duration", type=float, help="stop cleanly after this many seconds")
+    s.set_defaults(func=cmd_serve)
+
+    e = sub.add_parser("experiment", help="run one of the paper's protocols in virtual time")
+    e.add_argument("name", choices=["step", "pursuit", "alignment", "physiologic"])
+    e.add_argument("--mode", choices=MODES)
+    e.add_argument("--config", type=Path)
+    e.add_argument("--seed", type=int)
+    e.add_argument("--profile", type=Path, help="motion profile CSV (t_s,x_mm,y_mm,z_mm)")
+    e.add_argument("--out", type=Path, help="output folder (default out/NAME-MODE)")
+    e.set_defaults(func=cmd_experiment)
+
+    b = sub.add_parser("bench", help="a measured benchmark; --json prints one JSON line")
+    b.add_argument("name", help="loop")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--config", type=Path)
+    b.add_argument("--seconds", type=float, default=20.0, help="how long to run (loop)")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ConfigError, ValueError) as exc:
+        print(f"octbot: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,210 @@
+"""The controller: a pure, synchronous step on a typed snapshot (no I/O, no await, no ground truth).
+
+Every cycle (4 ms) it
+1. judges its inputs: eye found (a fresh, finite estimate of the target eye), pupil found and near,
+   robot feedback fresh — a stale or non-finite input counts as lost;
+2. steps the state machine (Fig. 4);
+3. computes the setpoint by the state's law — recovery pose, eq. (1) or eq. (2) — and, in mode
+   pupil+aiming, the aiming offsets for the galvos and the reference arm;
+4. plans the cycle's robot command on a Ruckig trajectory to the setpoint (clamped beforehand into
+   the workspace and the stand-off, so that the planned path respects them too).
+The safety supervisor then checks the command, and `accept()` takes back what actually left.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from octbot.config import Config
+from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
+from octbot.control.safety import Command, SafetySupervisor
+from octbot.control.state_machine import TrackingState, next_state
+from octbot.control.trajectory import TrajectoryGenerator
+from octbot.state import EyeEstimate, PupilEstimate, RobotFeedback, Vec
+
+
+@dataclass(frozen=True)
+class ControlInput:
+    """A snapshot of SharedState and of the operator's inputs, taken at `t_s`."""
+
+    t_s: float
+    robot: RobotFeedback | None
+    eye: tuple[tuple[int, EyeEstimate] | None, ...]  # (sequence number, estimate) per eye camera
+    pupil: tuple[int, PupilEstimate] | None
+    armed: bool
+    mode: str
+    fault: str | None = None
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    command: Command
+    state: TrackingState
+    mode: str
+    armed: bool
+    aligned: bool
+    fault: str | None
+    setpoint_mm: Vec
+    error_mm: Vec | None  # the controller's own alignment error estimate (scanner frame)
+    eye_x_mm: float | None  # the nearest cornea along x, for the stand-off check
+
+
+def _finite(v: Vec | None) -> bool:
+    return v is not None and bool(np.all(np.isfinite(v)))
+
+
+class Controller:
+    def __init__(self, cfg: Config, supervisor: SafetySupervisor) -> None:
+        c = cfg.control
+        self.cfg = cfg
+        self.supervisor = supervisor
+        self.state = TrackingState.RECOVERY
+        self.trajectory = TrajectoryGenerator(
+            c.period_s, c.max_speed_mm_s, c.max_accel_mm_s2, c.max_jerk_mm_s3
+        )
+        self.average = MovingAverage(c.moving_average)
+        self._seen: dict[int, int] = {}  # camera index -> last sequence number taken
+        self._standoff = np.array([c.working_distance_mm, 0.0, 0.0])
+        self._apex_to_pupil = np.array([c.apex_to_pupil_mm, 0.0, 0.0])
+        self._recovery = np.array(c.recovery_mm)
+        self._aligned_since: float | None = None
+        self._last_other_eye_x: float | None = None
+
+    # ------------------------------------------------------------------------------ inputs
+    def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None]:
+        """Push new estimates of the target eye into the moving average; report whether the eye is
+        found (a fresh estimate) and the nearest cornea's x seen in fresh estimates."""
+        c = self.cfg.control
+        found = False
+        nearest: float | None = None
+        for cam, item in enumerate(inp.eye):
+            if item is None:
+                continue
+            seq, est = item
+            fresh = inp.t_s - est.t_s <= c.eye_lost_after_s
+            target = est.eye(c.target_eye)
+            other = est.eye("right" if c.target_eye == "left" else "left")
+            if self._seen.get(cam) != seq:
+                self._seen[cam] = seq
+                if _finite(target):
+                    self.average.push(np.asarray(target))
+            if fresh and _finite(target):
+                found = True
+            for e in (target, other):
+                if fresh and _finite(e):
+                    x = float(e[0])  # type: ignore[index]
+                    nearest = x if nearest is None else min(nearest, x)
+        return found, nearest
+
+    def _pupil_error(self, inp: ControlInput) -> Vec | None:
+        """p: the corneal apex relative to the focal point, from the pupil estimate (scanner frame),
+        or None when the pupil is lost (not found, stale or non-finite)."""
+        if inp.pupil is None:
+            return None
+        _, est = inp.pupil
+        if not est.found or inp.t_s - est.t_s > self.cfg.control.pupil_lost_after_s:
+            return None
+        if not _finite(est.position_mm):
+            return None
+        return est.position_mm - self._apex_to_pupil
+
+    # -------------------------------------------------------------------------------- step
+    def step(self, inp: ControlInput) -> ControlOutput | None:
+        """One control cycle. None until the robot has reported where it is."""
+        c = self.cfg.control
+        robot = inp.robot
+        fault = inp.fault
+        if robot is None or not _finite(robot.position_mm):
+            if not self.trajectory.started:
+                return None
+            fault = fault or "no robot feedback"
+        elif inp.t_s - robot.t_s > c.robot_stale_after_s:
+            fault = fault or f"robot feedback stale ({(inp.t_s - robot.t_s) * 1e3:.0f} ms)"
+        if not self.trajectory.started:
+            assert robot is not None
+            self.trajectory.reset(robot.position_mm)
+            self.supervisor.reset(robot.position_mm)
+
+        eye_found, nearest_x = self._take_eye_samples(inp)
+        p = self._pupil_error(inp)
+        use_pupil = inp.mode != "eye"
+        pupil_near = p is not None and math.hypot(p[1], p[2]) <= c.pupil_near_mm
+        armed = inp.armed and fault is None
+        self.state = next_state(
+            self.state,
+            armed=armed,
+            eye_found=eye_found,
+            pupil_found=p is not None,
+            pupil_near=pupil_near,
+            use_pupil=use_pupil,
+        )
+        if self.state is TrackingState.RECOVERY and not eye_found:
+            self.average.clear()  # stale samples must not steer the next approach
+
+        galvo = (0.0, 0.0)
+        stage = c.stage_neutral_mm
+        error: Vec | None = None
+        r_actual = robot.position_mm if robot is not None and _finite(robot.position_mm) else None
+        match self.state:
+            case TrackingState.RECOVERY:
+                setpoint = self._recovery
+            case TrackingState.TRACK_EYE:
+                mean = self.average.mean()
+                assert mean is not None  # eye found implies at least one sample
+                setpoint = eye_setpoint(mean, self._standoff)
+                if r_actual is not None:
+                    error = setpoint - r_actual
+            case TrackingState.TRACK_PUPIL:
+                assert p is not None and r_actual is not None
+                setpoint = pupil_setpoint(r_actual, p, c.kp)
+                error = p
+                apex_x = float(r_actual[0] + c.working_distance_mm + p[0])
+                nearest_x = apex_x if nearest_x is None else min(nearest_x, apex_x)
+                if inp.mode == "pupil+aiming":
+                    galvo, stage = aiming(p, c.stage_neutral_mm)
+
+        aligned = self._aligned(inp.t_s, error, inp.mode)
+        target = self.supervisor.allowed_target(setpoint, nearest_x)
+        proposed = self.trajectory.next(target)
+        return ControlOutput(
+            command=Command(proposed, galvo, stage),
+            state=self.state,
+            mode=inp.mode,
+            armed=armed,
+            aligned=aligned,
+            fault=fault,
+            setpoint_mm=setpoint,
+            error_mm=error,
+            eye_x_mm=nearest_x,
+        )
+
+    def _aligned(self, t_s: float, error: Vec | None, mode: str) -> bool:
+        """Aligned: in the mode's final state with the controller's own error within tolerance
+        (lateral and axial), held for `aligned_hold_s`."""
+        c = self.cfg.control
+        final = TrackingState.TRACK_EYE if mode == "eye" else TrackingState.TRACK_PUPIL
+        ok = (
+            self.state is final
+            and error is not None
+            and math.hypot(error[1], error[2]) <= c.aligned_tolerance_mm
+            and abs(error[0]) <= c.aligned_axial_tolerance_mm
+        )
+        if not ok:
+            self._aligned_since = None
+            return False
+        if self._aligned_since is None:
+            self._aligned_since = t_s
+        return t_s - self._aligned_since >= c.aligned_hold_s - 1e-9
+
+    def run_step(self, inp: ControlInput) -> ControlOutput | None:
+        """`step` plus the supervisor's check and the hand-back of what left: the whole cycle."""
+        out = self.step(inp)
+        if out is None:
+            return None
+        safe = self.supervisor.check(inp.t_s, out.command, out.eye_x_mm)
+        self.trajectory.accept(safe.robot_mm, out.command.robot_mm)
+        return dataclasses.replace(out, command=safe)

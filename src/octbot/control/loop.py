@@ -1,0 +1,163 @@
+"""The 4 ms control loop: paced on absolute deadlines (t0 + k·dt), it snapshots SharedState, runs the
+controller and the supervisor, writes the actuators and publishes its status. It counts missed
+cycles (a deadline passed before the previous cycle finished) and keeps its wake-up jitter and step
+time for the loop benchmark."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from octbot.clock import Clock
+from octbot.control.controller import ControlInput, ControlOutput, Controller
+from octbot.hw.protocols import GalvoOffsets, ReferenceArm, Robot
+from octbot.state import ControlStatus, SharedState, Stamped
+
+
+@dataclass
+class OperatorInputs:
+    """What the operator (command line, console) sets; read by the loop every cycle. A withdrawal or
+    an emergency stop is a change here, never a second code path."""
+
+    armed: bool
+    mode: str
+    estop: bool = False
+    fault: str | None = None
+
+    def arm(self) -> None:
+        if self.estop:
+            raise ValueError("emergency stop is latched: reset it before arming")
+        self.armed = True
+
+    def withdraw(self) -> None:
+        self.armed = False
+
+    def emergency_stop(self) -> None:
+        self.estop = True
+        self.armed = False
+
+    def reset_estop(self) -> None:
+        self.estop = False
+
+
+class _Ring:
+    """A preallocated ring of floats (no allocation on the control path)."""
+
+    def __init__(self, size: int) -> None:
+        self.data = np.zeros(size)
+        self.n = 0
+
+    def add(self, v: float) -> None:
+        self.data[self.n % len(self.data)] = v
+        self.n += 1
+
+    def values(self) -> np.ndarray:
+        return self.data[: min(self.n, len(self.data))]
+
+
+@dataclass
+class LoopStats:
+    cycles: int = 0
+    missed: int = 0
+    jitter_s: _Ring = field(default_factory=lambda: _Ring(1 << 16))
+    step_s: _Ring = field(default_factory=lambda: _Ring(1 << 16))
+
+
+def _stamped(slot_latest: Stamped | None) -> tuple[int, object] | None:  # type: ignore[type-arg]
+    return None if slot_latest is None else (slot_latest.seq, slot_latest.sample)
+
+
+def snapshot(state: SharedState, t_s: float, ops: OperatorInputs) -> ControlInput:
+    return ControlInput(
+        t_s=t_s,
+        robot=state.robot.get(),
+        eye=(_stamped(state.eye_left.latest), _stamped(state.eye_right.latest)),  # type: ignore[arg-type]
+        pupil=_stamped(state.pupil.latest),  # type: ignore[arg-type]
+        armed=ops.armed and not ops.estop,
+        mode=ops.mode,
+        fault=ops.fault,
+    )
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        clock: Clock,
+        state: SharedState,
+        controller: Controller,
+        ops: OperatorInputs,
+        robot: Robot,
+        galvo: GalvoOffsets,
+        stage: ReferenceArm,
+    ) -> None:
+        self.clock = clock
+        self.state = state
+        self.controller = controller
+        self.ops = ops
+        self.robot = robot
+        self.galvo = galvo
+        self.stage = stage
+        self.period_s = controller.cfg.control.period_s
+        self.stats = LoopStats()
+        self.last: ControlOutput | None = None
+        self.on_fault: Callable[[str], None] = lambda message: None
+
+    async def _write(self, device: Robot | GalvoOffsets | ReferenceArm, value: Any) -> None:
+        """A write that fails is a device fault (reported, and the rig withdraws), not the end of
+        the loop: the other actuators still need their commands."""
+        try:
+            await device.write(value)
+        except Exception as exc:  # a driver may raise anything on a broken link
+            self.on_fault(f"{device.name} write failed: {exc}")
+
+    async def run(self) -> None:
+        clock = self.clock
+        period = self.period_s
+        t0 = clock.now()
+        k = 0
+        stats = self.stats
+        while True:
+            deadline = t0 + k * period
+            await clock.sleep_until(deadline)
+            now = clock.now()
+            late = now - deadline
+            if late >= period:
+                # whole periods overslept are missed cycles: skip them rather than run back to back
+                skipped = math.floor(late / period)
+                stats.missed += skipped
+                k += skipped
+                deadline = t0 + k * period
+            stats.jitter_s.add(now - deadline)
+            w0 = time.perf_counter()
+            out = self.controller.run_step(snapshot(self.state, now, self.ops))
+            stats.step_s.add(time.perf_counter() - w0)
+            if out is not None:
+                self.last = out
+                cmd = out.command
+                await self._write(self.robot, cmd.robot_mm)
+                await self._write(self.galvo, cmd.galvo_mm)
+                await self._write(self.stage, cmd.stage_mm)
+                self.state.control.put(
+                    ControlStatus(
+                        t_s=now,
+                        state=out.state.value,
+                        mode=out.mode,
+                        armed=out.armed,
+                        aligned=out.aligned,
+                        fault=out.fault,
+                        robot_command_mm=cmd.robot_mm,
+                        galvo_offset_mm=cmd.galvo_mm,
+                        stage_mm=cmd.stage_mm,
+                        error_mm=out.error_mm,
+                        interventions=self.controller.supervisor.interventions,
+                        overruns=stats.missed,
+                    ),
+                    now,
+                )
+            stats.cycles += 1
+            k += 1

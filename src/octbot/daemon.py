@@ -1,0 +1,200 @@
+"""The daemon: assembles the rig from the config, runs a task per device and the 4 ms control loop
+in one asyncio process, supervises them and shuts down cleanly.
+
+A device task that fails does not take the process down: the failure is recorded, reported, and set
+as the controller's `fault` input, which withdraws the scanner to the recovery pose. Only a failure of
+the control loop itself ends the daemon (with a non-zero exit), since nothing could then withdraw.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import sys
+from dataclasses import dataclass, field
+from typing import TextIO
+
+from octbot.clock import Clock
+from octbot.config import MODES, Config, ConfigError
+from octbot.control.controller import Controller
+from octbot.control.loop import ControlLoop, OperatorInputs
+from octbot.control.safety import SafetySupervisor
+from octbot.hw.protocols import Device, GalvoOffsets, ReferenceArm, Robot
+from octbot.sim.devices import SimEyeCamera, SimGalvo, SimPupilCameras, SimRefArm, SimRobot
+from octbot.sim.world import SimWorld
+from octbot.state import SharedState
+
+log = logging.getLogger("octbot.daemon")
+
+
+@dataclass
+class Rig:
+    robot: Robot
+    galvo: GalvoOffsets
+    stage: ReferenceArm
+    sensors: list[Device]
+    world: SimWorld | None = None  # the simulated world, when the rig is simulated
+
+    @property
+    def devices(self) -> list[Device]:
+        return [self.robot, self.galvo, self.stage, *self.sensors]
+
+
+def build_rig(cfg: Config, clock: Clock) -> Rig:
+    """The one place where backends are chosen from the config. Today the rig is the built-in
+    simulated one; real drivers (EGM, DAQmx, Zaber, RealSense, GenICam) join this `match`."""
+    world = SimWorld(cfg)
+    match cfg.sim.sensors:
+        case "measurement":
+            sensors: list[Device] = [
+                SimEyeCamera(world, clock, "left", rng_index=2),
+                SimEyeCamera(world, clock, "right", rng_index=3),
+                SimPupilCameras(world, clock, rng_index=4),
+            ]
+        case "image":
+            raise ConfigError(
+                f"{cfg.source}: 'sim.sensors' = 'image' needs the rendered cameras and image "
+                "trackers, which are not built yet; use 'measurement'"
+            )
+    return Rig(SimRobot(world, clock), SimGalvo(world, clock), SimRefArm(world, clock), sensors, world)
+
+
+@dataclass
+class Daemon:
+    cfg: Config
+    clock: Clock
+    out: TextIO | None = None  # where the headless status line goes (None: nowhere)
+    state: SharedState = field(default_factory=SharedState)
+
+    def __post_init__(self) -> None:
+        self.rig = build_rig(self.cfg, self.clock)
+        self.ops = OperatorInputs(armed=self.cfg.control.auto_arm, mode=self.cfg.control.mode)
+        self.supervisor = SafetySupervisor(self.cfg)
+        self.controller = Controller(self.cfg, self.supervisor)
+        self.loop = ControlLoop(
+            self.clock,
+            self.state,
+            self.controller,
+            self.ops,
+            self.rig.robot,
+            self.rig.galvo,
+            self.rig.stage,
+        )
+        self.loop.on_fault = self.report_fault
+        self._tasks: list[asyncio.Task[None]] = []
+        self.stopping = asyncio.Event()
+
+    # ------------------------------------------------------------------------------ commands
+    def command(self, name: str, value: str | None = None) -> None:
+        """The one validated path for operator commands (command line, console)."""
+        match name:
+            case "arm":
+                self.ops.arm()
+            case "withdraw":
+                self.ops.withdraw()
+            case "stop":
+                self.ops.emergency_stop()
+            case "reset":
+                self.ops.reset_estop()
+            case "mode":
+                if value not in MODES:
+                    raise ValueError(f"mode must be one of {', '.join(MODES)}, got {value!r}")
+                self.ops.mode = value
+            case _:
+                raise ValueError(f"unknown command {name!r}")
+
+    def report_fault(self, message: str) -> None:
+        if message in self.state.faults:
+            return
+        self.state.faults.append(message)
+        self.ops.fault = self.ops.fault or message
+        log.error("fault: %s — withdrawing to the recovery pose", message)
+        if self.out is not None:
+            print(f"ERROR {message} — withdrawing to the recovery pose", file=self.out, flush=True)
+
+    def _device_done(self, device: Device, task: asyncio.Task[None]) -> None:
+        if task.cancelled():
+            return
+        exc = task.exception()
+        health = self.state.device(device.name)
+        health.link = "down"
+        if exc is not None:
+            health.errors += 1
+            health.last_error = f"{type(exc).__name__}: {exc}"
+            self.report_fault(f"{device.name} failed: {exc}")
+        else:
+            self.report_fault(f"{device.name} stopped")
+
+    # ---------------------------------------------------------------------------------- run
+    async def start(self) -> None:
+        for dev in self.rig.devices:
+            await dev.connect()
+            task = asyncio.create_task(dev.run(self.state), name=f"device:{dev.name}")
+            task.add_done_callback(lambda t, d=dev: self._device_done(d, t))
+            self._tasks.append(task)
+        self.loop_task = asyncio.create_task(self.loop.run(), name="control-loop")
+        self._tasks.append(self.loop_task)
+        if self.out is not None:
+            self._tasks.append(asyncio.create_task(self._status(), name="status"))
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        for dev in self.rig.devices:
+            with contextlib.suppress(Exception):
+                await dev.close()
+
+    async def run(self, duration_s: float | None = None) -> int:
+        """Run until `duration_s` passes, `stopping` is set, or the control loop dies."""
+        await self.start()
+        try:
+            waiters: list[asyncio.Future[object]] = [
+                asyncio.ensure_future(self.stopping.wait()),
+                self.loop_task,  # type: ignore[list-item]
+            ]
+            timeout = None if duration_s is None else max(0.0, duration_s)
+            done, pending = await asyncio.wait(
+                waiters, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
+            )
+            for w in waiters[:1]:
+                w.cancel()
+            if self.loop_task in done and not self.loop_task.cancelled():
+                exc = self.loop_task.exception()
+                msg = f"control loop failed: {type(exc).__name__}: {exc}"
+                log.error(msg)
+                print(f"ERROR {msg}", file=self.out or sys.stderr, flush=True)
+                return 1
+            return 0
+        finally:
+            await self.stop()
+
+    def status_line(self) -> str:
+        s = self.state.control.get()
+        stats = self.loop.stats
+        if s is None:
+            return f"t={self.clock.now():7.2f} s  waiting for robot feedback"
+        err = s.error_mm
+        if err is None:
+            lat, ax = "--", "--"
+        else:
+            lat, ax = f"{math.hypot(err[1], err[2]):.3f}", f"{abs(err[0]):.3f}"
+        fault = f"  fault: {s.fault}" if s.fault else ""
+        return (
+            f"t={s.t_s:7.2f} s  {s.state:<10}  mode={s.mode:<12}  "
+            f"{'armed' if s.armed else 'disarmed':<8}  {'aligned' if s.aligned else '':<7}  "
+            f"err lat={lat} mm ax={ax} mm  overruns={stats.missed}  "
+            f"interventions={s.interventions}{fault}"
+        )
+
+    async def _status(self) -> None:
+        period = self.cfg.daemon.status_period_s
+        t0 = self.clock.now()
+        k = 1
+        while True:
+            await self.clock.sleep_until(t0 + k * period)
+            k += 1
+            print(self.status_line(), file=self.out, flush=True)

@@ -1,0 +1,60 @@
+"""The device protocols. Each device kind is a small async interface: `connect()`, `close()` (also
+through `async with`), `run(state)` — the device's own task, which streams its readings into
+SharedState until cancelled — and, for actuators, a typed `write(command)` that returns what was
+actually sent after clamping to the device's range. Real drivers and simulated twins implement the
+same protocols; the rig is assembled from the config in one place (`octbot.daemon`)."""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+from octbot.state import SharedState, Vec
+
+
+@runtime_checkable
+class Device(Protocol):
+    name: str
+
+    async def connect(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    async def run(self, state: SharedState) -> None:
+        """Stream readings into `state` until cancelled; raise on a device failure."""
+        ...
+
+
+class Robot(Device, Protocol):
+    """Cartesian position streaming (EGM): feedback into `state.robot`, setpoints out."""
+
+    async def write(self, position_mm: Vec) -> Vec: ...
+
+
+class GalvoOffsets(Device, Protocol):
+    """Lateral aiming offset (y, z) in mm at the focal plane, added to the scan waveform."""
+
+    range_mm: float
+
+    async def write(self, offset_mm: tuple[float, float]) -> tuple[float, float]: ...
+
+
+class ReferenceArm(Device, Protocol):
+    """The motorized reference-arm stage; position feedback into `state.stage`."""
+
+    min_mm: float
+    max_mm: float
+
+    async def write(self, position_mm: float) -> float: ...
+
+
+class EyeCamera(Device, Protocol):
+    """A fixed-base RGB-D camera with its eye tracker: estimates into `state.eye_left/right`."""
+
+
+class PupilCameras(Device, Protocol):
+    """The inline and offset pupil cameras with the stereo pupil tracker: estimates into
+    `state.pupil`."""
+
+
+class Digitizer(Device, Protocol):
+    """The OCT digitizer (raw spectra); arrives with the OCT engine."""

@@ -1,0 +1,336 @@
+"""Simulated twins of the rig's devices, driven by one SimWorld.
+
+They implement the protocols of `octbot.hw.protocols` and expose test hooks: `inject_fault()` makes
+the device fail the way a real one would (its task raises), `commands` records what was written.
+The sensors here work at the measurement level (`sim.sensors = "measurement"`): they turn the ground
+truth into estimates with the noise of the paper's Table I, at the cameras' rates and latencies,
+only while the eye is in the camera's view.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from types import TracebackType
+
+import numpy as np
+
+from octbot.clock import Clock
+from octbot.config import EyeCameraConfig, EyeCameraPose, PupilCameraConfig
+from octbot.sim.world import SimWorld
+from octbot.state import (
+    EyeEstimate,
+    GalvoState,
+    PupilEstimate,
+    RobotFeedback,
+    SharedState,
+    StageState,
+)
+from octbot.state import Vec
+
+
+class DeviceFault(RuntimeError):
+    """A device stopped working (a real driver raises this on a lost link or a device error)."""
+
+
+class SimDevice:
+    name = "sim"
+
+    def __init__(self, world: SimWorld, clock: Clock) -> None:
+        self.world = world
+        self.clock = clock
+        self.connected = False
+        self._fault: str | None = None
+
+    async def connect(self) -> None:
+        self.connected = True
+
+    async def close(self) -> None:
+        self.connected = False
+
+    async def __aenter__(self) -> SimDevice:
+        await self.connect()
+        return self
+
+    async def __aexit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()
+
+    def inject_fault(self, message: str = "injected fault") -> None:
+        """Test hook: the device fails at its next cycle."""
+        self._fault = message
+
+    def _check(self) -> None:
+        if self._fault is not None:
+            raise DeviceFault(f"{self.name}: {self._fault}")
+
+    async def _periodic(self, rate_hz: float, phase_s: float = 0.0):  # type: ignore[no-untyped-def]
+        """Yield the times of a fixed-rate cycle, on absolute deadlines."""
+        t0 = self.clock.now() + phase_s
+        k = 0
+        while True:
+            t = t0 + k / rate_hz
+            await self.clock.sleep_until(t)
+            self._check()
+            yield t
+            k += 1
+
+
+# ------------------------------------------------------------------------------------ actuators
+class SimRobot(SimDevice):
+    """The IRB 120 behind EGM: feedback at 250 Hz; setpoints go into the robot plant."""
+
+    name = "robot"
+
+    def __init__(self, world: SimWorld, clock: Clock) -> None:
+        super().__init__(world, clock)
+        self.commands: deque[tuple[float, Vec]] = deque(maxlen=1000)
+        self._last: tuple[float, Vec] | None = None
+
+    async def run(self, state: SharedState) -> None:
+        health = state.device(self.name)
+        health.link = "up"
+        async for t in self._periodic(self.world.cfg.sim.robot.rate_hz):
+            self.world.robot.advance(t)
+            pos = self.world.robot.position_mm
+            vel = np.zeros(3) if self._last is None else (pos - self._last[1]) / (t - self._last[0])
+            self._last = (t, pos)
+            state.robot.put(RobotFeedback(t, pos, vel), t)
+            health.samples += 1
+            health.last_t_s = t
+
+    async def write(self, position_mm: Vec) -> Vec:
+        self._check()
+        t = self.clock.now()
+        self.world.robot.advance(t)
+        self.world.robot.command(t, position_mm)
+        self.commands.append((t, position_mm))
+        return position_mm
+
+
+class SimGalvo(SimDevice):
+    name = "galvo"
+
+    def __init__(self, world: SimWorld, clock: Clock) -> None:
+        super().__init__(world, clock)
+        self.range_mm = world.cfg.sim.galvo.range_mm
+        self._state: SharedState | None = None
+
+    async def run(self, state: SharedState) -> None:
+        self._state = state
+        state.device(self.name).link = "up"
+        async for _ in self._periodic(100.0):
+            pass  # the analog output has nothing to read back; the loop only watches for faults
+
+    async def write(self, offset_mm: tuple[float, float]) -> tuple[float, float]:
+        self._check()
+        t = self.clock.now()
+        r = self.range_mm
+        sent = (min(max(offset_mm[0], -r), r), min(max(offset_mm[1], -r), r))
+        self.world.galvo.command(t, sent)
+        if self._state is not None:
+            self._state.galvo.put(GalvoState(t, sent), t)
+        return sent
+
+
+class SimRefArm(SimDevice):
+    """The Zaber stage behind its serial link: a move command takes `command_latency_ms` to reach
+    the device, and the link carries at most `update_hz` of them (newer setpoints replace a
+    pending one). Position is polled back at the same rate."""
+
+    name = "ref_arm"
+
+    def __init__(self, world: SimWorld, clock: Clock) -> None:
+        super().__init__(world, clock)
+        cfg = world.cfg
+        self.min_mm = cfg.safety.stage_min_mm
+        self.max_mm = cfg.safety.stage_max_mm
+        self._latency_s = cfg.sim.ref_arm.command_latency_ms * 1e-3
+        self._rate_hz = cfg.sim.ref_arm.update_hz
+        self._pending: float | None = None
+        self._last_sent: float | None = None
+
+    async def run(self, state: SharedState) -> None:
+        health = state.device(self.name)
+        health.link = "up"
+        loop = asyncio.get_running_loop()
+        async for t in self._periodic(self._rate_hz):
+            if self._pending is not None and self._pending != self._last_sent:
+                target = self._pending
+                self._last_sent = target
+                loop.call_at(t + self._latency_s, self._arrive, target)
+            self.world.stage.advance(t)
+            state.stage.put(StageState(t, self.world.stage.position_mm), t)
+            health.samples += 1
+            health.last_t_s = t
+
+    def _arrive(self, target_mm: float) -> None:
+        self.world.stage.command(self.clock.now(), target_mm)
+
+    async def write(self, position_mm: float) -> float:
+        self._check()
+        sent = min(max(float(position_mm), self.min_mm), self.max_mm)
+        self._pending = sent
+        return sent
+
+
+# -------------------------------------------------------------------------- measurement sensors
+class BiasField:
+    """A smooth, position-dependent systematic error (std `sigma_mm` per axis, correlation length
+    `length_mm`): a sum of random plane waves. It is what makes accuracy worse than precision in the
+    paper's Table I (calibration and depth errors that change across the workspace)."""
+
+    WAVES = 6
+
+    def __init__(self, sigma_mm: Vec, length_mm: float, rng: np.random.Generator) -> None:
+        k = rng.normal(size=(3, self.WAVES, 3))
+        k *= (math.pi / length_mm) / np.linalg.norm(k, axis=2, keepdims=True)
+        self._k = k
+        self._phase = rng.uniform(0, 2 * math.pi, size=(3, self.WAVES))
+        self._amp = np.asarray(sigma_mm, dtype=float) * math.sqrt(2.0 / self.WAVES)
+
+    def at(self, p_mm: Vec) -> Vec:
+        return self._amp * np.cos(self._k @ p_mm + self._phase).sum(axis=1)
+
+
+def _noise_sigma(lateral_um: float, axial_um: float) -> Vec:
+    return np.array([axial_um, lateral_um, lateral_um]) * 1e-3
+
+
+class SimEyeCamera(SimDevice):
+    """A fixed D415 with its eye tracker, at the measurement level: at each frame, every eye inside
+    the camera's depth field of view is estimated (robot frame) with Table I noise and a bias field;
+    the estimate arrives `latency_ms` after the frame."""
+
+    def __init__(self, world: SimWorld, clock: Clock, side: str, rng_index: int) -> None:
+        super().__init__(world, clock)
+        self.name = f"eye_camera_{side}"
+        self.side = side
+        self.cfg: EyeCameraConfig = world.cfg.sim.eye_camera
+        pose: EyeCameraPose = getattr(self.cfg, side)
+        self.position_mm = np.array(pose.position_mm)
+        fwd = np.array(pose.look_at_mm) - self.position_mm
+        self._fwd = fwd / np.linalg.norm(fwd)
+        right = np.cross(self._fwd, np.array([0.0, 0.0, 1.0]))
+        self._right = right / np.linalg.norm(right)
+        self._up = np.cross(self._right, self._fwd)
+        self._rng = world.rng(rng_index)
+        self._sigma = _noise_sigma(self.cfg.lateral_precision_um, self.cfg.axial_precision_um)
+        bias = _noise_sigma(self.cfg.lateral_bias_um, self.cfg.axial_bias_um)
+        self._bias = BiasField(bias, self.cfg.bias_length_mm, self._rng)
+
+    def sees(self, p_mm: Vec) -> bool:
+        d = p_mm - self.position_mm
+        z = float(d @ self._fwd)
+        if not self.cfg.min_depth_mm <= z <= self.cfg.max_depth_mm:
+            return False
+        h = math.degrees(math.atan2(abs(float(d @ self._right)), z))
+        v = math.degrees(math.atan2(abs(float(d @ self._up)), z))
+        return h <= self.cfg.hfov_deg / 2 and v <= self.cfg.vfov_deg / 2
+
+    def measure(self, t_s: float) -> EyeEstimate:
+        out: dict[str, Vec | None] = {}
+        for eye in ("left", "right"):
+            p = self.world.head.apex_mm(eye, t_s)
+            if self.world.head.present and self.sees(p):
+                out[eye] = p + self._bias.at(p) + self._rng.normal(size=3) * self._sigma
+            else:
+                out[eye] = None
+        return EyeEstimate(t_s, self.side, out["left"], out["right"])
+
+    async def run(self, state: SharedState) -> None:
+        slot = state.eye_left if self.side == "left" else state.eye_right
+        health = state.device(self.name)
+        health.link = "up"
+        loop = asyncio.get_running_loop()
+        latency = self.cfg.latency_ms * 1e-3
+        # the two cameras run free of each other: offset the right one by half a frame
+        phase = 0.5 / self.cfg.fps if self.side == "right" else 0.0
+
+        def publish(est: EyeEstimate) -> None:
+            slot.put(est, self.clock.now())
+            health.samples += 1
+            health.last_t_s = est.t_s
+
+        async for t in self._periodic(self.cfg.fps, phase):
+            loop.call_at(t + latency, publish, self.measure(t))
+
+
+class SimPupilCameras(SimDevice):
+    """The inline (230 fps) and offset (140 fps) pupil cameras with the stereo tracker, at the
+    measurement level. Lateral position comes from the inline camera at its rate; depth needs the
+    offset camera and is held between its frames (zero-order hold, paper §III-B). The pupil is found
+    only while it lies within the inline camera's field and depth range."""
+
+    name = "pupil_cameras"
+
+    def __init__(self, world: SimWorld, clock: Clock, rng_index: int) -> None:
+        super().__init__(world, clock)
+        self.cfg: PupilCameraConfig = world.cfg.sim.pupil_camera
+        self._rng = world.rng(rng_index)
+        self._sigma = _noise_sigma(self.cfg.lateral_precision_um, self.cfg.axial_precision_um)
+        bias = _noise_sigma(self.cfg.lateral_bias_um, self.cfg.axial_bias_um)
+        self._bias = BiasField(bias, self.cfg.bias_length_mm, self._rng)
+        self._depth_mm: float | None = None  # latest depth from the offset camera (held)
+
+    def _relative(self, t_s: float) -> Vec | None:
+        """The target eye's pupil relative to the focal point, if the inline camera sees it."""
+        w = self.world
+        w.advance(t_s)
+        if not w.head.present:
+            return None
+        rel = w.head.pupil_mm(w.target_eye, t_s) - w.focal_point_mm()
+        c = self.cfg
+        if abs(rel[1]) > c.half_field_y_mm or abs(rel[2]) > c.half_field_z_mm:
+            return None
+        if abs(rel[0]) > c.axial_range_mm:
+            return None
+        return rel
+
+    async def _offset_camera(self) -> None:
+        loop = asyncio.get_running_loop()
+        latency = self.cfg.offset_latency_ms * 1e-3
+
+        def arrive(depth: float | None) -> None:
+            self._depth_mm = depth
+
+        async for t in self._periodic(self.cfg.offset_fps, 0.25 / self.cfg.offset_fps):
+            rel = self._relative(t)
+            depth = None
+            if rel is not None:
+                depth = float(rel[0] + self._bias.at(rel)[0] + self._rng.normal() * self._sigma[0])
+            loop.call_at(t + latency, arrive, depth)
+
+    async def run(self, state: SharedState) -> None:
+        health = state.device(self.name)
+        health.link = "up"
+        loop = asyncio.get_running_loop()
+        latency = self.cfg.inline_latency_ms * 1e-3
+        nan3 = np.full(3, np.nan)
+
+        def publish(t_cap: float, lateral: Vec | None) -> None:
+            depth = self._depth_mm
+            if lateral is None or depth is None:
+                est = PupilEstimate(t_cap, False, nan3)
+            else:
+                est = PupilEstimate(t_cap, True, np.array([depth, lateral[0], lateral[1]]))
+            state.pupil.put(est, self.clock.now())
+            health.samples += 1
+            health.last_t_s = t_cap
+
+        offset_task = asyncio.ensure_future(self._offset_camera())
+        try:
+            async for t in self._periodic(self.cfg.inline_fps):
+                if offset_task.done():
+                    offset_task.result()  # re-raise the offset camera's failure
+                rel = self._relative(t)
+                lateral = None
+                if rel is not None:
+                    noisy = rel + self._bias.at(rel) + self._rng.normal(size=3) * self._sigma
+                    lateral = noisy[1:]
+                loop.call_at(t + latency, publish, t, lateral)
+        finally:
+            offset_task.cancel()
+            await asyncio.gather(offset_task, return_exceptions=True)

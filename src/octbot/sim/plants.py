@@ -1,0 +1,144 @@
+"""The simulated actuators' physics: robot (EGM), galvanometers, reference-arm stage.
+
+Each plant is advanced lazily: `advance(t)` integrates exactly from its last time to `t`, so the
+plant is the same whether it is sampled at 250 Hz by its driver twin or at 1 kHz by an experiment.
+Commands must come in time order.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from octbot.config import GalvoSimConfig, RefArmSimConfig, RobotSimConfig
+from octbot.state import Vec
+
+
+def _first_order(y: Vec, u: Vec, dt_s: float, tau_s: float) -> Vec:
+    """Exact step of dy/dt = (u − y)/τ over dt with u held."""
+    if tau_s <= 0:
+        return u.copy()
+    return u + (y - u) * math.exp(-dt_s / tau_s)
+
+
+class RobotPlant:
+    """IRB 120 under EGM position control: the commanded position takes effect after a transport lag
+    (paper §V: ≈50 ms) and is smoothed by the servo (a first-order lag, assumed). On top, the arm
+    wanders within its repeatability (10 µm) as an Ornstein–Uhlenbeck process."""
+
+    def __init__(self, cfg: RobotSimConfig, start_mm: Vec, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        self._lag_s = cfg.lag_ms * 1e-3
+        self._tau_s = cfg.servo_tau_ms * 1e-3
+        self._t = 0.0
+        self._u = np.array(start_mm, dtype=float)  # the command now in effect (after the lag)
+        self._y = self._u.copy()  # servo output: the nominal position, noise-free
+        self._queue: deque[tuple[float, Vec]] = deque()
+        self._noise = np.zeros(3)
+        self._rng = rng
+        self._sigma_mm = cfg.repeatability_um * 1e-3
+        self._noise_tau_s = cfg.repeatability_tau_ms * 1e-3
+
+    def command(self, t_s: float, position_mm: Vec) -> None:
+        self._queue.append((t_s + self._lag_s, np.array(position_mm, dtype=float)))
+
+    def advance(self, t_s: float) -> None:
+        if t_s <= self._t:
+            return
+        dt_total = t_s - self._t
+        while self._queue and self._queue[0][0] <= t_s:
+            t_apply, u = self._queue.popleft()
+            if t_apply > self._t:
+                self._y = _first_order(self._y, self._u, t_apply - self._t, self._tau_s)
+                self._t = t_apply
+            self._u = u
+        self._y = _first_order(self._y, self._u, t_s - self._t, self._tau_s)
+        self._t = t_s
+        if self._sigma_mm > 0:
+            a = math.exp(-dt_total / self._noise_tau_s)
+            self._noise = self._noise * a + self._rng.normal(size=3) * (
+                self._sigma_mm * math.sqrt(1 - a * a)
+            )
+
+    @property
+    def nominal_mm(self) -> Vec:
+        """Where the servo puts the tool, without the repeatability wander (for speed metrics)."""
+        return self._y.copy()
+
+    @property
+    def position_mm(self) -> Vec:
+        """Where the tool actually is."""
+        return self._y + self._noise
+
+
+class GalvoPlant:
+    """Two galvanometers: a fast first-order response to the commanded offset, within ±range."""
+
+    def __init__(self, cfg: GalvoSimConfig) -> None:
+        self._tau_s = cfg.tau_ms * 1e-3
+        self._range = cfg.range_mm
+        self._t = 0.0
+        self._u = np.zeros(2)
+        self._y = np.zeros(2)
+
+    def command(self, t_s: float, offset_mm: tuple[float, float]) -> None:
+        self.advance(t_s)
+        self._u = np.clip(np.array(offset_mm, dtype=float), -self._range, self._range)
+
+    def advance(self, t_s: float) -> None:
+        if t_s > self._t:
+            self._y = _first_order(self._y, self._u, t_s - self._t, self._tau_s)
+            self._t = t_s
+
+    @property
+    def offset_mm(self) -> Vec:
+        return self._y.copy()
+
+
+class StagePlant:
+    """The reference-arm linear stage: moves to its target with speed and acceleration limits (a
+    trapezoidal profile, as a stepper stage's controller runs), integrated in 0.5 ms sub-steps."""
+
+    SUBSTEP_S = 0.0005
+
+    def __init__(self, cfg: RefArmSimConfig, start_mm: float) -> None:
+        self._vmax = cfg.max_speed_mm_s
+        self._amax = cfg.max_accel_mm_s2
+        self._travel = cfg.travel_mm
+        self._t = 0.0
+        self._x = float(start_mm)
+        self._v = 0.0
+        self._target = float(start_mm)
+
+    def command(self, t_s: float, target_mm: float) -> None:
+        self.advance(t_s)
+        self._target = min(max(float(target_mm), 0.0), self._travel)
+
+    def advance(self, t_s: float) -> None:
+        while self._t < t_s:
+            dt = min(self.SUBSTEP_S, t_s - self._t)
+            err = self._target - self._x
+            if abs(err) < 1e-9 and abs(self._v) < 1e-9:
+                self._t = t_s
+                return
+            # the fastest speed from which the stage can still stop at the target
+            v_des = math.copysign(min(self._vmax, math.sqrt(2 * self._amax * abs(err))), err)
+            dv = max(-self._amax * dt, min(self._amax * dt, v_des - self._v))
+            v_new = self._v + dv
+            step = 0.5 * (self._v + v_new) * dt
+            if (err > 0 and step >= err) or (err < 0 and step <= err):
+                self._x, self._v = self._target, 0.0
+            else:
+                self._x += step
+                self._v = v_new
+            self._t += dt
+
+    @property
+    def position_mm(self) -> float:
+        return self._x
+
+    @property
+    def velocity_mm_s(self) -> float:
+        return self._v

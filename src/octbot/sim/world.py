@@ -1,0 +1,96 @@
+"""The simulated world: a mannequin head with two eyes facing the robot, and the plants.
+
+This is the only place that knows the ground truth. Driver twins read it to produce measurements and
+write commands into its plants; experiments read it to score. The controller never sees it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from octbot.config import Config
+from octbot.sim import motion
+from octbot.sim.plants import GalvoPlant, RobotPlant, StagePlant
+from octbot.state import Vec
+
+
+class Mannequin:
+    """The head: its reference point (midway between the corneal apices) plus the motion profile.
+    The eyes look along −x (at the robot); the apparent pupil lies `apex_to_pupil_mm` behind the apex."""
+
+    def __init__(self, position_mm: Vec, ipd_mm: float, apex_to_pupil_mm: float,
+                 profile: motion.MotionProfile) -> None:
+        self.position_mm = np.array(position_mm, dtype=float)
+        self.half_ipd_mm = ipd_mm / 2
+        self.apex_to_pupil_mm = apex_to_pupil_mm
+        self.profile = profile
+        self.present = True  # False once the patient has left
+
+    def apex_mm(self, eye: str, t_s: float) -> Vec:
+        """Corneal apex of `eye` ('left' is the patient's left: −y, as the head faces −x)."""
+        side = -1.0 if eye == "left" else 1.0
+        p = self.position_mm + self.profile.displacement_mm(t_s)
+        p[1] += side * self.half_ipd_mm
+        return p
+
+    def pupil_mm(self, eye: str, t_s: float) -> Vec:
+        p = self.apex_mm(eye, t_s)
+        p[0] += self.apex_to_pupil_mm
+        return p
+
+
+class SimWorld:
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        seeds = np.random.SeedSequence(cfg.sim.seed).spawn(8)
+        self.rngs = [np.random.default_rng(s) for s in seeds]
+        profile = motion.from_config(cfg.sim.motion, self.rngs[0])
+        self.head = Mannequin(
+            np.array(cfg.sim.head.position_mm),
+            cfg.sim.head.ipd_mm,
+            cfg.sim.head.apex_to_pupil_mm,
+            profile,
+        )
+        self.robot = RobotPlant(cfg.sim.robot, np.array(cfg.control.recovery_mm), self.rngs[1])
+        self.galvo = GalvoPlant(cfg.sim.galvo)
+        self.stage = StagePlant(cfg.sim.ref_arm, cfg.control.stage_neutral_mm)
+        self.target_eye = cfg.control.target_eye
+
+    def rng(self, index: int) -> np.random.Generator:
+        """Independent random streams for the twins (index 2..7), so adding a sensor does not change
+        another's noise."""
+        return self.rngs[index]
+
+    def advance(self, t_s: float) -> None:
+        self.robot.advance(t_s)
+        self.galvo.advance(t_s)
+        self.stage.advance(t_s)
+
+    def focal_point_mm(self) -> Vec:
+        """The scanner's focal point (robot frame) at the plants' current time."""
+        p = self.robot.position_mm
+        p[0] += self.cfg.sim.scanner.working_distance_mm
+        return p
+
+    # ---------------------------------------------------------------- SPEC §4 ground-truth errors
+    def errors(self, t_s: float) -> tuple[Vec, float]:
+        """(lateral error (y, z), axial error) of the scan against the target eye at `t_s`.
+
+        Lateral: true pupil centre minus scan centre (robot + galvo offset). Axial: the corneal
+        apex's depth in the OCT window minus its target depth; the window moves with the robot and
+        the reference arm (a longer reference arm looks deeper)."""
+        self.advance(t_s)
+        sc = self.cfg.sim.scanner
+        robot = self.robot.position_mm
+        pupil = self.head.pupil_mm(self.target_eye, t_s)
+        apex = self.head.apex_mm(self.target_eye, t_s)
+        lateral = pupil[1:] - (robot[1:] + self.galvo.offset_mm)
+        ref_shift = self.stage.position_mm - self.cfg.control.stage_neutral_mm
+        depth = sc.apex_target_depth_mm + (apex[0] - robot[0] - sc.working_distance_mm) - ref_shift
+        return lateral, depth - sc.apex_target_depth_mm
+
+    def standoff_mm(self, t_s: float) -> float:
+        """Axial distance from the objective to the nearer cornea (true)."""
+        self.advance(t_s)
+        x = self.robot.nominal_mm[0]
+        return float(min(self.head.apex_mm(e, t_s)[0] for e in ("left", "right")) - x)

@@ -1,0 +1,150 @@
+"""SharedState: the latest sample of every stream, each with its timestamp and a sequence number.
+
+Drivers (real or simulated) write here; the control loop, the recorder and the console read here.
+All positions are in millimetres. Frames: "robot" = the robot base frame (+x toward the patient along
+the optical axis, +y lateral, +z up); "scanner" = the robot frame translated to the scanner's focal
+point (the robot holds the scanner's orientation fixed). Times are seconds on the daemon's clock.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+Vec = NDArray[np.float64]
+
+S = TypeVar("S")
+
+
+def vec(x: float, y: float, z: float) -> Vec:
+    return np.array((x, y, z), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class RobotFeedback:
+    """The robot's measured tool position (robot frame) at `t_s`, as EGM reports it."""
+
+    t_s: float
+    position_mm: Vec
+    velocity_mm_s: Vec
+
+
+@dataclass(frozen=True)
+class EyeEstimate:
+    """One eye camera's estimate of both corneal apices (robot frame) from a frame taken at `t_s`.
+    An eye the camera cannot see is None."""
+
+    t_s: float
+    camera: str
+    left_mm: Vec | None
+    right_mm: Vec | None
+
+    def eye(self, which: str) -> Vec | None:
+        return self.left_mm if which == "left" else self.right_mm
+
+
+@dataclass(frozen=True)
+class PupilEstimate:
+    """The pupil tracker's estimate from the inline frame taken at `t_s`: the pupil centre in the
+    scanner frame (relative to the focal point). `found` is False when no pupil is in view."""
+
+    t_s: float
+    found: bool
+    position_mm: Vec
+
+
+@dataclass(frozen=True)
+class GalvoState:
+    """Lateral aiming offset (y, z) at the focal plane that the galvos apply, in mm."""
+
+    t_s: float
+    offset_mm: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class StageState:
+    """Reference-arm stage position along its travel, in mm."""
+
+    t_s: float
+    position_mm: float
+
+
+@dataclass(frozen=True)
+class ControlStatus:
+    """What the control loop decided in its last cycle (published every cycle)."""
+
+    t_s: float
+    state: str
+    mode: str
+    armed: bool
+    aligned: bool
+    fault: str | None
+    robot_command_mm: Vec
+    galvo_offset_mm: tuple[float, float]
+    stage_mm: float
+    error_mm: Vec | None
+    interventions: int
+    overruns: int
+
+
+@dataclass
+class Stamped(Generic[S]):
+    seq: int
+    t_received_s: float
+    sample: S
+
+
+class Slot(Generic[S]):
+    """The latest sample of one stream, plus a short history for the recorder and the console."""
+
+    def __init__(self, name: str, history: int = 0) -> None:
+        self.name = name
+        self.seq = 0
+        self.latest: Stamped[S] | None = None
+        self.history: deque[Stamped[S]] = deque(maxlen=history or None) if history else deque()
+        self._keep = history > 0
+
+    def put(self, sample: S, t_received_s: float) -> Stamped[S]:
+        self.seq += 1
+        stamped = Stamped(self.seq, t_received_s, sample)
+        self.latest = stamped
+        if self._keep:
+            self.history.append(stamped)
+        return stamped
+
+    def get(self) -> S | None:
+        return None if self.latest is None else self.latest.sample
+
+
+@dataclass
+class DeviceHealth:
+    """Per-device counters the daemon keeps for the status line and the console."""
+
+    name: str
+    samples: int = 0
+    errors: int = 0
+    last_t_s: float | None = None
+    link: str = "down"
+    last_error: str | None = None
+
+
+@dataclass
+class SharedState:
+    robot: Slot[RobotFeedback] = field(default_factory=lambda: Slot("robot"))
+    eye_left: Slot[EyeEstimate] = field(default_factory=lambda: Slot("eye_left"))
+    eye_right: Slot[EyeEstimate] = field(default_factory=lambda: Slot("eye_right"))
+    pupil: Slot[PupilEstimate] = field(default_factory=lambda: Slot("pupil"))
+    galvo: Slot[GalvoState] = field(default_factory=lambda: Slot("galvo"))
+    stage: Slot[StageState] = field(default_factory=lambda: Slot("stage"))
+    control: Slot[ControlStatus] = field(default_factory=lambda: Slot("control", history=2500))
+    health: dict[str, DeviceHealth] = field(default_factory=dict)
+    faults: list[str] = field(default_factory=list)
+
+    def device(self, name: str) -> DeviceHealth:
+        if name not in self.health:
+            self.health[name] = DeviceHealth(name)
+        return self.health[name]
