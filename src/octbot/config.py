@@ -57,6 +57,7 @@ class ControlConfig:
     pupil_near_mm: float = _f(gt=0)
     recovery_mm: Vec3
     stage_neutral_mm: float = _f(ge=0)
+    aiming_latency_compensation: bool
     aligned_tolerance_mm: float = _f(gt=0)
     aligned_axial_tolerance_mm: float = _f(gt=0)
     aligned_hold_s: float = _f(ge=0)
@@ -321,7 +322,7 @@ def _convert(tp: Any, value: Any, meta: Any, dotted: str, source: str) -> Any:
         return number
     if origin is tuple:
         args = get_args(tp)
-        if not isinstance(value, list):
+        if not isinstance(value, list | tuple):
             raise ConfigError(f"{source}: '{dotted}' must be an array, got {value!r}")
         variadic = len(args) == 2 and args[1] is Ellipsis
         if not variadic and len(value) != len(args):

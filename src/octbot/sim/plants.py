@@ -24,17 +24,22 @@ def _first_order(y: Vec, u: Vec, dt_s: float, tau_s: float) -> Vec:
 
 
 class RobotPlant:
-    """IRB 120 under EGM position control: the commanded position takes effect after a transport lag
-    (paper §V: ≈50 ms) and is smoothed by the servo (a first-order lag, assumed). On top, the arm
-    wanders within its repeatability (10 µm) as an Ornstein–Uhlenbeck process."""
+    """IRB 120 under EGM position control: each setpoint takes effect after a transport lag (paper
+    §V: ≈50 ms); the controller interpolates linearly to it over one EGM cycle (as a robot
+    controller interpolates its position reference) and the servo follows with a first-order lag
+    (assumed). On top, the arm wanders within its repeatability (10 µm) as an Ornstein–Uhlenbeck
+    process."""
 
     def __init__(self, cfg: RobotSimConfig, start_mm: Vec, rng: np.random.Generator) -> None:
         self.cfg = cfg
         self._lag_s = cfg.lag_ms * 1e-3
         self._tau_s = cfg.servo_tau_ms * 1e-3
+        self._ramp_s = 1.0 / cfg.rate_hz
         self._t = 0.0
-        self._u = np.array(start_mm, dtype=float)  # the command now in effect (after the lag)
-        self._y = self._u.copy()  # servo output: the nominal position, noise-free
+        start = np.array(start_mm, dtype=float)
+        # the interpolated reference: from _u0 at _t0 to _u1 at _t0 + ramp, then held
+        self._u0, self._u1, self._t0 = start.copy(), start.copy(), 0.0
+        self._y = start.copy()  # servo output: the nominal position, noise-free
         self._queue: deque[tuple[float, Vec]] = deque()
         self._noise = np.zeros(3)
         self._rng = rng
@@ -44,6 +49,31 @@ class RobotPlant:
     def command(self, t_s: float, position_mm: Vec) -> None:
         self._queue.append((t_s + self._lag_s, np.array(position_mm, dtype=float)))
 
+    def _reference(self, t_s: float) -> Vec:
+        f = min(max((t_s - self._t0) / self._ramp_s, 0.0), 1.0)
+        return self._u0 + (self._u1 - self._u0) * f
+
+    def _integrate(self, t_end: float) -> None:
+        """Exact servo response from self._t to t_end under the current reference segment."""
+        tau = self._tau_s
+        ramp_end = self._t0 + self._ramp_s
+        if self._t < ramp_end:
+            t_b = min(t_end, ramp_end)
+            slope = (self._u1 - self._u0) / self._ramp_s
+            ua, ub = self._reference(self._t), self._reference(t_b)
+            if tau <= 0:
+                self._y = ub
+            else:
+                # dy/dt = (u − y)/τ with u = ua + slope·(t − ta):
+                # y(t) = u(t) − slope·τ + (y_a − u_a + slope·τ)·exp(−(t − t_a)/τ)
+                self._y = ub - slope * tau + (self._y - ua + slope * tau) * math.exp(
+                    -(t_b - self._t) / tau
+                )
+            self._t = t_b
+        if t_end > self._t:
+            self._y = _first_order(self._y, self._u1, t_end - self._t, tau)
+            self._t = t_end
+
     def advance(self, t_s: float) -> None:
         if t_s <= self._t:
             return
@@ -51,11 +81,11 @@ class RobotPlant:
         while self._queue and self._queue[0][0] <= t_s:
             t_apply, u = self._queue.popleft()
             if t_apply > self._t:
-                self._y = _first_order(self._y, self._u, t_apply - self._t, self._tau_s)
-                self._t = t_apply
-            self._u = u
-        self._y = _first_order(self._y, self._u, t_s - self._t, self._tau_s)
-        self._t = t_s
+                self._integrate(t_apply)
+            self._u0 = self._reference(max(t_apply, self._t))
+            self._u1 = u
+            self._t0 = max(t_apply, self._t)
+        self._integrate(t_s)
         if self._sigma_mm > 0:
             a = math.exp(-dt_total / self._noise_tau_s)
             self._noise = self._noise * a + self._rng.normal(size=3) * (

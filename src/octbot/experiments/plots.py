@@ -1,0 +1,87 @@
+"""PNG plots of the experiments: scanner position and error against time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from octbot.experiments.harness import STATES  # noqa: E402
+
+
+def _state_band(ax: Any, t: np.ndarray, state: np.ndarray) -> None:
+    colours = {0: "#f4cccc", 1: "#fff2cc", 2: "#d9ead3"}
+    if len(t) == 0:
+        return
+    start = 0
+    for i in range(1, len(t) + 1):
+        if i == len(t) or state[i] != state[start]:
+            ax.axvspan(t[start], t[min(i, len(t) - 1)], color=colours[int(state[start])],
+                       alpha=0.5, lw=0)
+            start = i
+
+
+def step_plot(path: Path, data: dict[str, Any], result: dict[str, Any]) -> None:
+    w, t_on, axis = data["window"], data["t_on"], data["axis"]
+    t_ms = (w["t_s"] - t_on) * 1e3
+    i = axis - 1
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    a1.plot(t_ms, w["pupil_mm"][:, axis], "k--", lw=1, label="true pupil")
+    a1.plot(t_ms, w["robot_mm"][:, axis], lw=1, label="robot")
+    a1.plot(t_ms, w["robot_mm"][:, axis] + w["galvo_mm"][:, i], lw=1.5, label="scan centre")
+    a1.set_ylabel(f"{'xyz'[axis]} position (mm)")
+    a1.legend(loc="lower right")
+    a1.set_title(f"step response, mode {result['mode']}: rise {result['rise_ms']} ms, "
+                 f"settling {result['settling_ms']} ms")
+    a2.plot(t_ms, w["lateral_mm"][:, i] * 1e3, lw=1)
+    band = 0.02 * abs(result["step_mm"]) * 1e3
+    a2.axhspan(-band, band, color="g", alpha=0.15, label="±2 % of the step")
+    a2.set_ylabel("lateral error (µm)")
+    a2.set_xlabel("time from step onset (ms)")
+    a2.set_ylim(-1.2 * abs(result["step_mm"]) * 1e3, 1.2 * abs(result["step_mm"]) * 1e3)
+    a2.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def runs_plot(path: Path, runs: list[tuple[str, dict[str, np.ndarray], Any]], title: str,
+              vol_s: float) -> None:
+    """Per run: scanner and true pupil (lateral y), and the lateral and axial errors; volume
+    windows shaded; the background shows the controller's state."""
+    fig, axes = plt.subplots(len(runs), 2, figsize=(12, 3.2 * len(runs)), squeeze=False)
+    for row, (label, a, starts) in enumerate(runs):
+        t = a["t_s"]
+        ax1, ax2 = axes[row]
+        _state_band(ax1, t, a["state"])
+        ax1.plot(t, a["pupil_mm"][:, 1], "k--", lw=1, label="true pupil y")
+        ax1.plot(t, a["robot_mm"][:, 1] + a["galvo_mm"][:, 0], lw=1, label="scan centre y")
+        ax1.plot(t, a["robot_mm"][:, 1], lw=0.8, alpha=0.7, label="robot y")
+        ax1.set_ylabel("y (mm)")
+        ax1.set_title(f"{label}")
+        ax1.legend(loc="best", fontsize=7)
+        lat = np.hypot(a["lateral_mm"][:, 0], a["lateral_mm"][:, 1])
+        ax2.semilogy(t, np.maximum(lat, 1e-4) * 1e3, lw=0.8, label="lateral |error|")
+        ax2.semilogy(t, np.maximum(np.abs(a["axial_mm"]), 1e-4) * 1e3, lw=0.8,
+                     label="axial |error|")
+        ax2.axhline(43, color="g", ls=":", lw=1, label="43 µm (lateral resolution)")
+        ax2.axhline(1000, color="r", ls=":", lw=1, label="1 mm (usable offset)")
+        ts = starts if isinstance(starts, list) else ([starts] if starts is not None else [])
+        for t0 in ts:
+            ax2.axvspan(t0, t0 + vol_s, color="b", alpha=0.08)
+        ax2.set_ylabel("error (µm)")
+        ax2.legend(loc="best", fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.5)
+               for c in ("#f4cccc", "#fff2cc", "#d9ead3")]
+    fig.legend(handles, STATES, loc="upper right", fontsize=8, title="state")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

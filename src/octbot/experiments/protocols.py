@@ -1,0 +1,186 @@
+"""The paper's protocols (Sec. IV) on the simulated rig, in virtual time.
+
+Each protocol returns (metrics, plot data). All start from Recovery with alignment armed at t = 0,
+as the paper's trials did."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from octbot import config as config_mod
+from octbot.config import Config
+from octbot.experiments import metrics as m
+from octbot.experiments.harness import Session, progress_bar, volume_duration_s
+from octbot.sim import motion
+
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def _with(cfg: Config, mode: str, **sections: dict[str, Any]) -> Config:
+    base = {"control": {"mode": mode, "auto_arm": True}}
+    for k, v in sections.items():
+        base[k] = {**base.get(k, {}), **v}
+    return config_mod.replace(cfg, **base)
+
+
+def _head_at(cfg: Config, offset_mm: np.ndarray) -> dict[str, Any]:
+    return {"head": {"position_mm": list(np.array(cfg.sim.head.position_mm) + offset_mm)}}
+
+
+async def _wait_aligned(s: Session) -> float | None:
+    return await s.wait_for(s.aligned, s.cfg.experiments.warmup_max_s)
+
+
+# ------------------------------------------------------------------------------------------ step
+async def step(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    e = cfg.experiments
+    c = _with(cfg, mode)
+    bar = progress_bar(e.warmup_max_s + 1 + e.step_observe_s, f"step {mode}")
+    async with Session(c, progress=bar) as s:
+        t_al = await _wait_aligned(s)
+        await s.sleep(1.0)  # a second of steady tracking before the step
+        t_on = s.now
+        axis = AXES[e.step_axis]
+        s.world.head.profile = motion.Step(e.step_mm, axis, t_on)
+        await s.sleep(e.step_observe_s)
+        w = s.window(t_on - 0.5, t_on + e.step_observe_s)
+        a = s.trace.arrays()
+    bar.close()
+    result = {"experiment": "step", "mode": mode}
+    result.update(m.step_response(w, t_on, e.step_mm, axis, c))
+    result["aligned_before_step"] = t_al is not None
+    result["safety"] = m.safety(a, c)
+    return result, {"window": w, "t_on": t_on, "axis": axis}
+
+
+# --------------------------------------------------------------------------------------- pursuit
+async def _pursuit_run(
+    cfg: Config, mode: str, profile: motion.MotionProfile, duration_s: float, label: str,
+    seed_offset: int,
+) -> tuple[dict[str, Any], dict[str, np.ndarray], list[float]]:
+    e = cfg.experiments
+    c = _with(cfg, mode, sim={"seed": cfg.sim.seed + seed_offset, **_head_at(
+        cfg, np.array(e.pursuit_start_offset_mm))})
+    vol_s = volume_duration_s(c)
+    bar = progress_bar(e.warmup_max_s + duration_s, label)
+    async with Session(c, progress=bar) as s:
+        t_al = await _wait_aligned(s)
+        t_on = s.now
+        profile.onset_s = t_on
+        s.world.head.profile = profile
+        n_vol = max(int(duration_s / vol_s), 0)
+        await s.sleep(max(duration_s, n_vol * vol_s) + 0.01)
+        a = s.trace.arrays()
+        starts = [t_on + k * vol_s for k in range(n_vol)]
+        vols = [m.score_volume(s.window(t0, t0 + vol_s), t0, c) for t0 in starts]
+    bar.close()
+    run: dict[str, Any] = {"aligned_at_s": m._r(t_al), "motion_start_s": m._r(t_on)}
+    run["volumes"] = vols
+    run["best_volume"] = m.best_volume(vols)
+    run["safety"] = m.safety(a, c)
+    return run, a, starts
+
+
+async def pursuit(
+    cfg: Config, mode: str, profile_csv: Path | None = None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    e = cfg.experiments
+    runs, plots = [], []
+    worst: list[dict[str, Any]] = []
+    if profile_csv is not None:
+        prof = motion.CsvProfile.load(profile_csv)
+        run, a, starts = await _pursuit_run(cfg, mode, prof, prof.duration_s, "pursuit csv", 0)
+        run = {"velocity_mm_s": None, "profile": str(profile_csv), **run}
+        runs.append(run)
+        plots.append(("profile", a, starts))
+    else:
+        for i, v in enumerate(e.pursuit_velocities_mm_s):
+            prof = motion.Pursuit(v, e.pursuit_distance_mm, np.array(e.pursuit_direction), 0.0)
+            run, a, starts = await _pursuit_run(
+                cfg, mode, prof, prof.duration_s, f"pursuit {v:g} mm/s {mode}", i
+            )
+            runs.append({"velocity_mm_s": v, **run})
+            plots.append((f"{v:g} mm/s", a, starts))
+    for r in runs:
+        worst.append(r.pop("safety"))
+    result = {"experiment": "pursuit", "mode": mode, "runs": runs, "safety": _worst(worst)}
+    return result, {"runs": plots}
+
+
+def _worst(blocks: list[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        "max_axis_speed_mm_s": max(b["max_axis_speed_mm_s"] for b in blocks),
+        "workspace_exits": sum(b["workspace_exits"] for b in blocks),
+        "min_standoff_mm": min(b["min_standoff_mm"] for b in blocks),
+        "configured_min_standoff_mm": blocks[0]["configured_min_standoff_mm"],
+    }
+
+
+# ------------------------------------------------------------------------------------- alignment
+async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    e = cfg.experiments
+    axis = AXES[e.alignment_axis]
+    positions, traces, blocks = [], [], []
+    for i, off in enumerate(e.alignment_offsets_mm):
+        name = "ABC"[i] if i < 3 else f"P{i}"
+        d = np.zeros(3)
+        d[axis] = off
+        c = _with(cfg, mode, sim={"seed": cfg.sim.seed + i, **_head_at(cfg, d)})
+        vol_s = volume_duration_s(c)
+        bar = progress_bar(e.alignment_timeout_s, f"alignment {name} {mode}")
+        async with Session(c, progress=bar) as s:
+            t_al = await s.wait_for(s.aligned, e.alignment_timeout_s)
+            vol = None
+            t_done = None
+            if t_al is not None:
+                await s.sleep(vol_s)  # acquire one volume
+                vol = m.score_volume(s.window(t_al, t_al + vol_s), t_al, c)
+                s.daemon.command("withdraw")
+                t_back = await s.wait_for(s.at_recovery, e.alignment_timeout_s)
+                t_done = t_back
+            a = s.trace.arrays()
+        bar.close()
+        positions.append({
+            "name": name,
+            "offset_mm": m._r(off),
+            "time_to_align_s": m._r(t_al),
+            "total_s": m._r(t_done),
+            "volume": vol,
+        })
+        traces.append((name, a, t_al))
+        blocks.append(m.safety(a, c))
+    result = {"experiment": "alignment", "mode": mode, "positions": positions,
+              "safety": _worst(blocks)}
+    return result, {"runs": traces}
+
+
+# ----------------------------------------------------------------------------------- physiologic
+async def physiologic(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    e = cfg.experiments
+    motion_cfg = dataclasses.asdict(cfg.sim.motion)
+    motion_cfg["profile"] = "physiologic"
+    c = _with(cfg, mode, sim={"motion": motion_cfg})
+    vol_s = volume_duration_s(c)
+    n = e.physiologic_volumes
+    bar = progress_bar(e.warmup_max_s + n * vol_s, f"physiologic {mode}")
+    async with Session(c, progress=bar) as s:
+        t_al = await _wait_aligned(s)
+        t0 = s.now
+        await s.sleep(n * vol_s + 0.01)
+        starts = [t0 + k * vol_s for k in range(n)]
+        vols = [m.score_volume(s.window(t, t + vol_s), t, c) for t in starts]
+        a = s.trace.arrays()
+    bar.close()
+    result = {
+        "experiment": "physiologic",
+        "mode": mode,
+        "aligned_at_s": m._r(t_al),
+        "volumes": vols,
+        "best_volume": m.best_volume(vols),
+        "safety": m.safety(a, c),
+    }
+    return result, {"runs": [("physiologic", a, starts)]}

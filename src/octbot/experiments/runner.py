@@ -1,0 +1,44 @@
+"""`octbot experiment NAME`: run a protocol in virtual time, write metrics.json and the plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from octbot.clock import run_virtual
+from octbot.config import MODES, Config
+from octbot.experiments import plots, protocols
+from octbot.experiments.harness import volume_duration_s
+
+NAMES = ("step", "pursuit", "alignment", "physiologic")
+
+
+def run(name: str, cfg: Config, *, mode: str, out_dir: Path, profile: Path | None = None
+        ) -> dict[str, Any]:
+    if name not in NAMES:
+        raise ValueError(f"unknown experiment {name!r} (available: {', '.join(NAMES)})")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if profile is not None and name != "pursuit":
+        raise ValueError("--profile applies to the pursuit experiment")
+    if cfg.sim.sensors != "measurement":
+        raise ValueError("sim.sensors = 'image' is not built yet; use 'measurement'")
+    match name:
+        case "step":
+            result, data = run_virtual(protocols.step(cfg, mode))
+        case "pursuit":
+            result, data = run_virtual(protocols.pursuit(cfg, mode, profile))
+        case "alignment":
+            result, data = run_virtual(protocols.alignment(cfg, mode))
+        case "physiologic":
+            result, data = run_virtual(protocols.physiologic(cfg, mode))
+    result["seed"] = cfg.sim.seed
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    if name == "step":
+        plots.step_plot(out_dir / "step.png", data, result)
+    else:
+        plots.runs_plot(out_dir / f"{name}.png", data["runs"], f"{name}, mode {mode}",
+                        volume_duration_s(cfg))
+    return result
