@@ -68,6 +68,7 @@ async def _pursuit_run(
     vol_s = volume_duration_s(c)
     bar = progress_bar(e.warmup_max_s + duration_s, label)
     async with Session(c, progress=bar) as s:
+        t_start = s.now
         t_al = await _wait_aligned(s)
         t_on = s.now
         profile.onset_s = t_on
@@ -78,7 +79,10 @@ async def _pursuit_run(
         starts = [t_on + k * vol_s for k in range(n_vol)]
         vols = [m.score_volume(s.window(t0, t0 + vol_s), t0, c) for t0 in starts]
     bar.close()
-    run: dict[str, Any] = {"aligned_at_s": m._r(t_al), "motion_start_s": m._r(t_on)}
+    run: dict[str, Any] = {
+        "aligned_at_s": None if t_al is None else m._r(t_al - t_start),
+        "motion_start_s": m._r(t_on - t_start),
+    }
     run["volumes"] = vols
     run["best_volume"] = m.best_volume(vols)
     run["safety"] = m.safety(a, c)
@@ -133,6 +137,7 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
         vol_s = volume_duration_s(c)
         bar = progress_bar(e.alignment_timeout_s, f"alignment {name} {mode}")
         async with Session(c, progress=bar) as s:
+            t_start = s.now
             t_al = await s.wait_for(s.aligned, e.alignment_timeout_s)
             vol = None
             t_done = None
@@ -147,8 +152,8 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
         positions.append({
             "name": name,
             "offset_mm": m._r(off),
-            "time_to_align_s": m._r(t_al),
-            "total_s": m._r(t_done),
+            "time_to_align_s": None if t_al is None else m._r(t_al - t_start),
+            "total_s": None if t_done is None else m._r(t_done - t_start),
             "volume": vol,
         })
         traces.append((name, a, t_al))
@@ -168,6 +173,7 @@ async def physiologic(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str,
     n = e.physiologic_volumes
     bar = progress_bar(e.warmup_max_s + n * vol_s, f"physiologic {mode}")
     async with Session(c, progress=bar) as s:
+        t_start = s.now
         t_al = await _wait_aligned(s)
         t0 = s.now
         await s.sleep(n * vol_s + 0.01)
@@ -178,7 +184,7 @@ async def physiologic(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str,
     result = {
         "experiment": "physiologic",
         "mode": mode,
-        "aligned_at_s": m._r(t_al),
+        "aligned_at_s": None if t_al is None else m._r(t_al - t_start),
         "volumes": vols,
         "best_volume": m.best_volume(vols),
         "safety": m.safety(a, c),
