@@ -40,8 +40,11 @@ async def _serve(cfg: config_mod.Config, headless: bool, duration: float | None)
         code = await daemon.run(duration)
     finally:
         clock.close()
-    print(f"octbot serve: stopped after {daemon.loop.stats.cycles} cycles, "
-          f"{daemon.loop.stats.missed} missed", flush=True)
+    print(
+        f"octbot serve: stopped after {daemon.loop.stats.cycles} cycles, "
+        f"{daemon.loop.stats.missed} missed",
+        flush=True,
+    )
     return code
 
 

@@ -26,7 +26,7 @@ class Clock(Protocol):
 
     def now(self) -> float: ...
 
-    async def sleep_until(self, deadline_s: float) -> None: ...
+    async def sleep_until(self, deadline_s: float, precise: bool = False) -> None: ...
 
     @property
     def virtual(self) -> bool: ...
@@ -49,7 +49,9 @@ class LoopClock:
     def now(self) -> float:
         return self.loop.time()
 
-    async def sleep_until(self, deadline_s: float) -> None:
+    async def sleep_until(self, deadline_s: float, precise: bool = False) -> None:
+        """Wake at `deadline_s` (loop time). `precise` asks for sub-millisecond wake-up where the
+        clock offers it (the control loop); other tasks ride the loop's ordinary 1 ms timers."""
         loop = self.loop
         if deadline_s <= loop.time():
             await asyncio.sleep(0)
@@ -68,7 +70,8 @@ def _set_done(fut: asyncio.Future[None]) -> None:
 
 
 class PreciseClock(LoopClock):
-    """The real monotonic clock with sub-millisecond wake-ups for the control loop.
+    """The real monotonic clock with sub-millisecond wake-ups for the control loop (only: a task
+    that asks for `precise` wake-ups costs the timer thread a spin and the GIL a hand-over).
 
     A single timer thread sleeps (clock_nanosleep, ~0.1 ms precision) to each deadline and wakes the
     loop through `call_soon_threadsafe`, whose self-pipe ends the loop's epoll wait at once.
@@ -107,7 +110,10 @@ class PreciseClock(LoopClock):
             if not loop.is_closed():
                 loop.call_soon_threadsafe(_set_done, fut)
 
-    async def sleep_until(self, deadline_s: float) -> None:
+    async def sleep_until(self, deadline_s: float, precise: bool = False) -> None:
+        if not precise:
+            await super().sleep_until(deadline_s)
+            return
         loop = asyncio.get_running_loop()
         if deadline_s <= loop.time():
             await asyncio.sleep(0)
@@ -131,7 +137,7 @@ class PreciseClock(LoopClock):
 
 # ----------------------------------------------------------------------------------- virtual time
 class _VirtualSelector(selectors.BaseSelector):
-    """Wraps the loop's real selector: polls real file descriptors without blocking, and when none is
+    """Wraps the loop's real selector: polls real file descriptors without blocking; when none is
     ready advances the loop's virtual time by the timeout instead of waiting it out."""
 
     def __init__(self, inner: selectors.BaseSelector, loop: VirtualTimeLoop) -> None:

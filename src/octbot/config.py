@@ -1,6 +1,6 @@
 """TOML → typed, frozen, validated configuration.
 
-The built-in simulated rig (`configs/sim.toml`, packaged with octbot) holds every value with its unit
+The built-in simulated rig (`configs/sim.toml`, packaged with octbot) holds every value, its unit
 and its source. A user's file may hold only some keys: it is laid over the built-in one. Validation
 happens once, on load: an unknown key, a wrong type or an out-of-range value is one `ConfigError`
 naming the key and the file.
@@ -354,10 +354,14 @@ def _check_consistency(cfg: Config, source: str) -> None:
     lo, hi = cfg.safety.workspace_min_mm, cfg.safety.workspace_max_mm
     for axis, a, b in zip("xyz", lo, hi, strict=True):
         if a >= b:
-            raise ConfigError(f"{source}: 'safety.workspace_min_mm' {axis} must be below the maximum")
+            raise ConfigError(
+                f"{source}: 'safety.workspace_min_mm' {axis} must be below the maximum"
+            )
     for axis, r, a, b in zip("xyz", cfg.control.recovery_mm, lo, hi, strict=True):
         if not a <= r <= b:
-            raise ConfigError(f"{source}: 'control.recovery_mm' {axis} = {r} is outside the workspace")
+            raise ConfigError(
+                f"{source}: 'control.recovery_mm' {axis} = {r} is outside the workspace"
+            )
     if not cfg.safety.stage_min_mm < cfg.safety.stage_max_mm:
         raise ConfigError(f"{source}: 'safety.stage_min_mm' must be below 'safety.stage_max_mm'")
     if not cfg.safety.stage_min_mm <= cfg.control.stage_neutral_mm <= cfg.safety.stage_max_mm:

@@ -1,9 +1,10 @@
 """The daemon: assembles the rig from the config, runs a task per device and the 4 ms control loop
 in one asyncio process, supervises them and shuts down cleanly.
 
-A device task that fails does not take the process down: the failure is recorded, reported, and set
-as the controller's `fault` input, which withdraws the scanner to the recovery pose. Only a failure of
-the control loop itself ends the daemon (with a non-zero exit), since nothing could then withdraw.
+A device task that fails does not take the process down: the failure is recorded, reported, and
+set as the controller's `fault` input, which withdraws the scanner to the recovery pose. Only a
+failure of the control loop itself ends the daemon (with a non-zero exit), since nothing could then
+withdraw.
 """
 
 from __future__ import annotations
@@ -58,7 +59,9 @@ def build_rig(cfg: Config, clock: Clock) -> Rig:
                 f"{cfg.source}: 'sim.sensors' = 'image' needs the rendered cameras and image "
                 "trackers, which are not built yet; use 'measurement'"
             )
-    return Rig(SimRobot(world, clock), SimGalvo(world, clock), SimRefArm(world, clock), sensors, world)
+    return Rig(
+        SimRobot(world, clock), SimGalvo(world, clock), SimRefArm(world, clock), sensors, world
+    )
 
 
 @dataclass
@@ -157,7 +160,7 @@ class Daemon:
                 self.loop_task,  # type: ignore[list-item]
             ]
             timeout = None if duration_s is None else max(0.0, duration_s)
-            done, pending = await asyncio.wait(
+            done, _ = await asyncio.wait(
                 waiters, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
             )
             for w in waiters[:1]:

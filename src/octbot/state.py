@@ -1,9 +1,9 @@
 """SharedState: the latest sample of every stream, each with its timestamp and a sequence number.
 
 Drivers (real or simulated) write here; the control loop, the recorder and the console read here.
-All positions are in millimetres. Frames: "robot" = the robot base frame (+x toward the patient along
-the optical axis, +y lateral, +z up); "scanner" = the robot frame translated to the scanner's focal
-point (the robot holds the scanner's orientation fixed). Times are seconds on the daemon's clock.
+All positions are in millimetres. Frames: "robot" = the robot base frame (+x toward the patient
+along the optical axis, +y lateral, +z up); "scanner" = the robot frame translated to the scanner's
+focal point (the robot holds the scanner's orientation fixed). Times: seconds, daemon's clock.
 """
 
 from __future__ import annotations

@@ -55,7 +55,8 @@ class ControlOutput:
 
 
 def _finite(v: Vec | None) -> bool:
-    return v is not None and bool(np.all(np.isfinite(v)))
+    # element-wise math.isfinite: a tenth of np.all(np.isfinite(v))'s cost on a 3-vector
+    return v is not None and all(map(math.isfinite, v.tolist()))
 
 
 class Controller:
@@ -130,8 +131,10 @@ class Controller:
             assert robot is not None
             self.trajectory.reset(robot.position_mm)
             self.supervisor.reset(robot.position_mm)
-        if robot is not None and _finite(robot.position_mm) and (
-            not self._robot_history or robot.t_s > self._robot_history[-1][0]
+        if (
+            robot is not None
+            and _finite(robot.position_mm)
+            and (not self._robot_history or robot.t_s > self._robot_history[-1][0])
         ):
             self._robot_history.append((robot.t_s, robot.position_mm))
 

@@ -15,30 +15,27 @@ class MovingAverage:
     def __init__(self, m: int) -> None:
         self.m = m
         self._samples: deque[Vec] = deque(maxlen=m)
-        self._sum = np.zeros(3)
+        self._mean: Vec | None = None
 
     def push(self, e_mm: Vec) -> None:
-        if len(self._samples) == self.m:
-            self._sum -= self._samples[0]
         self._samples.append(e_mm)
-        self._sum = self._sum + e_mm
+        # recomputed from the samples (m at most) on each new one, not kept as a running sum, so
+        # no rounding drift builds up; the control cycle reads the cached mean
+        self._mean = np.mean(np.asarray(self._samples), axis=0)
 
     def clear(self) -> None:
         self._samples.clear()
-        self._sum = np.zeros(3)
+        self._mean = None
 
     def __len__(self) -> int:
         return len(self._samples)
 
     def mean(self) -> Vec | None:
-        if not self._samples:
-            return None
-        # recomputed from the samples (15 at most) rather than the running sum, so no drift builds up
-        return np.mean(np.asarray(self._samples), axis=0)
+        return self._mean
 
 
 def eye_setpoint(mean_eye_mm: Vec, standoff_mm: Vec) -> Vec:
-    """Eq. (1): r_n = C_R · mean(e) + C_t, with the camera pose (C_R, C_t) already applied by the eye
+    """Eq. (1): r_n = C_R · mean(e) + C_t, the camera pose (C_R, C_t) already applied by the eye
     tracker (its estimates are in the robot frame), plus the stand-off that puts the eye at the
     scanner's focal point: `standoff_mm` = (working distance, 0, 0)."""
     return mean_eye_mm - standoff_mm

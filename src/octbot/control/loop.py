@@ -1,5 +1,5 @@
-"""The 4 ms control loop: paced on absolute deadlines (t0 + k·dt), it snapshots SharedState, runs the
-controller and the supervisor, writes the actuators and publishes its status. It counts missed
+"""The 4 ms control loop: paced on absolute deadlines (t0 + k·dt), it snapshots SharedState, runs
+the controller and the supervisor, writes the actuators and publishes its status. It counts missed
 cycles (a deadline passed before the previous cycle finished) and keeps its wake-up jitter and step
 time for the loop benchmark."""
 
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from octbot.clock import Clock
-from octbot.control.controller import ControlInput, ControlOutput, Controller
+from octbot.control.controller import ControlInput, Controller, ControlOutput
 from octbot.hw.protocols import GalvoOffsets, ReferenceArm, Robot
 from octbot.state import ControlStatus, SharedState, Stamped
 
@@ -123,7 +123,7 @@ class ControlLoop:
         stats = self.stats
         while True:
             deadline = t0 + k * period
-            await clock.sleep_until(deadline)
+            await clock.sleep_until(deadline, precise=True)
             now = clock.now()
             late = now - deadline
             if late >= period:

@@ -134,5 +134,11 @@ def volume_duration_s(cfg: Config) -> float:
 
 def progress_bar(total_s: float, desc: str) -> tqdm:
     # disable=None: shown on a terminal, silent in logs and CI
-    return tqdm(total=math.ceil(total_s), desc=desc, unit="s", disable=None, leave=False,
-                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} sim-s")
+    return tqdm(
+        total=math.ceil(total_s),
+        desc=desc,
+        unit="s",
+        disable=None,
+        leave=False,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} sim-s",
+    )

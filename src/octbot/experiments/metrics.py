@@ -10,8 +10,12 @@ import numpy as np
 from octbot.config import Config
 
 # SPEC §4 thresholds
-STABLE = {"lateral_rms_um": 43.0, "axial_rms_um": 50.0, "lateral_offset_um": 500.0,
-          "axial_offset_um": 250.0}
+STABLE = {
+    "lateral_rms_um": 43.0,
+    "axial_rms_um": 50.0,
+    "lateral_offset_um": 500.0,
+    "axial_offset_um": 250.0,
+}
 USABLE = {"lateral_rms_um": 200.0, "lateral_offset_um": 1000.0, "axial_offset_um": 1000.0}
 USABLE_APEX_FRACTION = 0.95
 
@@ -58,8 +62,7 @@ def score_volume(w: dict[str, np.ndarray], t_start_s: float, cfg: Config) -> dic
     }
     stable = all(v[k] <= lim for k, lim in STABLE.items()) and v["apex_fraction"] == 1.0
     usable = (
-        all(v[k] <= lim for k, lim in USABLE.items())
-        and v["apex_fraction"] >= USABLE_APEX_FRACTION
+        all(v[k] <= lim for k, lim in USABLE.items()) and v["apex_fraction"] >= USABLE_APEX_FRACTION
     )
     out: dict[str, Any] = {k: _r(x, 4 if k == "apex_fraction" else 1) for k, x in v.items()}
     out["stable"] = bool(stable)
@@ -134,7 +137,7 @@ def step_response(
     t10, t90 = _first_crossing(ta, r, 0.1), _first_crossing(ta, r, 0.9)
     rise = (t90 - t10) if t10 is not None and t90 is not None else None
     # the same rise seen at B-scan resolution, as OCT images show it (one value per 6.4 ms B-scan)
-    per = max(int(round(cfg.scan.bscan_s / float(np.median(np.diff(t))))), 1)
+    per = max(round(cfg.scan.bscan_s / float(np.median(np.diff(t)))), 1)
     nb = len(r) // per
     rb = r[: nb * per].reshape(nb, per).mean(axis=1)
     tb = ta[: nb * per].reshape(nb, per).mean(axis=1)

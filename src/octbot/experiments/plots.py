@@ -8,10 +8,10 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from octbot.experiments.harness import STATES  # noqa: E402
+from octbot.experiments.harness import STATES
 
 
 def _state_band(ax: Any, t: np.ndarray, state: np.ndarray) -> None:
@@ -21,8 +21,9 @@ def _state_band(ax: Any, t: np.ndarray, state: np.ndarray) -> None:
     start = 0
     for i in range(1, len(t) + 1):
         if i == len(t) or state[i] != state[start]:
-            ax.axvspan(t[start], t[min(i, len(t) - 1)], color=colours[int(state[start])],
-                       alpha=0.5, lw=0)
+            ax.axvspan(
+                t[start], t[min(i, len(t) - 1)], color=colours[int(state[start])], alpha=0.5, lw=0
+            )
             start = i
 
 
@@ -36,8 +37,10 @@ def step_plot(path: Path, data: dict[str, Any], result: dict[str, Any]) -> None:
     a1.plot(t_ms, w["robot_mm"][:, axis] + w["galvo_mm"][:, i], lw=1.5, label="scan centre")
     a1.set_ylabel(f"{'xyz'[axis]} position (mm)")
     a1.legend(loc="lower right")
-    a1.set_title(f"step response, mode {result['mode']}: rise {result['rise_ms']} ms, "
-                 f"settling {result['settling_ms']} ms")
+    a1.set_title(
+        f"step response, mode {result['mode']}: rise {result['rise_ms']} ms, "
+        f"settling {result['settling_ms']} ms"
+    )
     a2.plot(t_ms, w["lateral_mm"][:, i] * 1e3, lw=1)
     band = 0.02 * abs(result["step_mm"]) * 1e3
     a2.axhspan(-band, band, color="g", alpha=0.15, label="±2 % of the step")
@@ -50,8 +53,9 @@ def step_plot(path: Path, data: dict[str, Any], result: dict[str, Any]) -> None:
     plt.close(fig)
 
 
-def runs_plot(path: Path, runs: list[tuple[str, dict[str, np.ndarray], Any]], title: str,
-              vol_s: float) -> None:
+def runs_plot(
+    path: Path, runs: list[tuple[str, dict[str, np.ndarray], Any]], title: str, vol_s: float
+) -> None:
     """Per run: scanner and true pupil (lateral y), and the lateral and axial errors; volume
     windows shaded; the background shows the controller's state."""
     fig, axes = plt.subplots(len(runs), 2, figsize=(12, 3.2 * len(runs)), squeeze=False)
@@ -67,8 +71,9 @@ def runs_plot(path: Path, runs: list[tuple[str, dict[str, np.ndarray], Any]], ti
         ax1.legend(loc="best", fontsize=7)
         lat = np.hypot(a["lateral_mm"][:, 0], a["lateral_mm"][:, 1])
         ax2.semilogy(t, np.maximum(lat, 1e-4) * 1e3, lw=0.8, label="lateral |error|")
-        ax2.semilogy(t, np.maximum(np.abs(a["axial_mm"]), 1e-4) * 1e3, lw=0.8,
-                     label="axial |error|")
+        ax2.semilogy(
+            t, np.maximum(np.abs(a["axial_mm"]), 1e-4) * 1e3, lw=0.8, label="axial |error|"
+        )
         ax2.axhline(43, color="g", ls=":", lw=1, label="43 µm (lateral resolution)")
         ax2.axhline(1000, color="r", ls=":", lw=1, label="1 mm (usable offset)")
         ts = starts if isinstance(starts, list) else ([starts] if starts is not None else [])
@@ -78,8 +83,9 @@ def runs_plot(path: Path, runs: list[tuple[str, dict[str, np.ndarray], Any]], ti
         ax2.legend(loc="best", fontsize=7)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.5)
-               for c in ("#f4cccc", "#fff2cc", "#d9ead3")]
+    handles = [
+        plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.5) for c in ("#f4cccc", "#fff2cc", "#d9ead3")
+    ]
     fig.legend(handles, STATES, loc="upper right", fontsize=8, title="state")
     fig.suptitle(title)
     fig.tight_layout()

@@ -59,12 +59,22 @@ async def step(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, Any]]:
 
 # --------------------------------------------------------------------------------------- pursuit
 async def _pursuit_run(
-    cfg: Config, mode: str, profile: motion.MotionProfile, duration_s: float, label: str,
+    cfg: Config,
+    mode: str,
+    profile: motion.MotionProfile,
+    duration_s: float,
+    label: str,
     seed_offset: int,
 ) -> tuple[dict[str, Any], dict[str, np.ndarray], list[float]]:
     e = cfg.experiments
-    c = _with(cfg, mode, sim={"seed": cfg.sim.seed + seed_offset, **_head_at(
-        cfg, np.array(e.pursuit_start_offset_mm))})
+    c = _with(
+        cfg,
+        mode,
+        sim={
+            "seed": cfg.sim.seed + seed_offset,
+            **_head_at(cfg, np.array(e.pursuit_start_offset_mm)),
+        },
+    )
     vol_s = volume_duration_s(c)
     bar = progress_bar(e.warmup_max_s + duration_s, label)
     async with Session(c, progress=bar) as s:
@@ -149,17 +159,23 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
                 t_done = t_back
             a = s.trace.arrays()
         bar.close()
-        positions.append({
-            "name": name,
-            "offset_mm": m._r(off),
-            "time_to_align_s": None if t_al is None else m._r(t_al - t_start),
-            "total_s": None if t_done is None else m._r(t_done - t_start),
-            "volume": vol,
-        })
+        positions.append(
+            {
+                "name": name,
+                "offset_mm": m._r(off),
+                "time_to_align_s": None if t_al is None else m._r(t_al - t_start),
+                "total_s": None if t_done is None else m._r(t_done - t_start),
+                "volume": vol,
+            }
+        )
         traces.append((name, a, t_al))
         blocks.append(m.safety(a, c))
-    result = {"experiment": "alignment", "mode": mode, "positions": positions,
-              "safety": _worst(blocks)}
+    result = {
+        "experiment": "alignment",
+        "mode": mode,
+        "positions": positions,
+        "safety": _worst(blocks),
+    }
     return result, {"runs": traces}
 
 

@@ -14,8 +14,9 @@ from octbot.experiments.harness import volume_duration_s
 NAMES = ("step", "pursuit", "alignment", "physiologic")
 
 
-def run(name: str, cfg: Config, *, mode: str, out_dir: Path, profile: Path | None = None
-        ) -> dict[str, Any]:
+def run(
+    name: str, cfg: Config, *, mode: str, out_dir: Path, profile: Path | None = None
+) -> dict[str, Any]:
     if name not in NAMES:
         raise ValueError(f"unknown experiment {name!r} (available: {', '.join(NAMES)})")
     if mode not in MODES:
@@ -39,6 +40,7 @@ def run(name: str, cfg: Config, *, mode: str, out_dir: Path, profile: Path | Non
     if name == "step":
         plots.step_plot(out_dir / "step.png", data, result)
     else:
-        plots.runs_plot(out_dir / f"{name}.png", data["runs"], f"{name}, mode {mode}",
-                        volume_duration_s(cfg))
+        plots.runs_plot(
+            out_dir / f"{name}.png", data["runs"], f"{name}, mode {mode}", volume_duration_s(cfg)
+        )
     return result

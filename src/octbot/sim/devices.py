@@ -26,8 +26,8 @@ from octbot.state import (
     RobotFeedback,
     SharedState,
     StageState,
+    Vec,
 )
-from octbot.state import Vec
 
 
 class DeviceFault(RuntimeError):

@@ -34,7 +34,7 @@ class Stationary:
 
 @dataclass
 class Step:
-    """A step of `amplitude_mm` along one axis at `onset_s` (paper §V: ≈5 mm lateral, mid-volume)."""
+    """A step of `amplitude_mm` along one axis at `onset_s` (paper §V: ≈5 mm lateral)."""
 
     amplitude_mm: float
     axis: int
@@ -76,7 +76,9 @@ class Physiologic:
     """Tremor, pulse, respiration and postural sway, each a sinusoid along its own random direction
     with a random phase (the sources of the frequencies and amplitudes are in the config)."""
 
-    components: list[tuple[float, float, Vec, float]]  # (frequency Hz, amplitude mm, direction, phase)
+    components: list[
+        tuple[float, float, Vec, float]
+    ]  # (frequency Hz, amplitude mm, direction, phase)
     onset_s: float = 0.0
 
     @classmethod

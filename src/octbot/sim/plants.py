@@ -66,8 +66,10 @@ class RobotPlant:
             else:
                 # dy/dt = (u − y)/τ with u = ua + slope·(t − ta):
                 # y(t) = u(t) − slope·τ + (y_a − u_a + slope·τ)·exp(−(t − t_a)/τ)
-                self._y = ub - slope * tau + (self._y - ua + slope * tau) * math.exp(
-                    -(t_b - self._t) / tau
+                self._y = (
+                    ub
+                    - slope * tau
+                    + (self._y - ua + slope * tau) * math.exp(-(t_b - self._t) / tau)
                 )
             self._t = t_b
         if t_end > self._t:

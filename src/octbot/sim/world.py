@@ -16,10 +16,16 @@ from octbot.state import Vec
 
 class Mannequin:
     """The head: its reference point (midway between the corneal apices) plus the motion profile.
-    The eyes look along −x (at the robot); the apparent pupil lies `apex_to_pupil_mm` behind the apex."""
+    The eyes look along −x (at the robot); the apparent pupil lies `apex_to_pupil_mm` behind the
+    apex."""
 
-    def __init__(self, position_mm: Vec, ipd_mm: float, apex_to_pupil_mm: float,
-                 profile: motion.MotionProfile) -> None:
+    def __init__(
+        self,
+        position_mm: Vec,
+        ipd_mm: float,
+        apex_to_pupil_mm: float,
+        profile: motion.MotionProfile,
+    ) -> None:
         self.position_mm = np.array(position_mm, dtype=float)
         self.half_ipd_mm = ipd_mm / 2
         self.apex_to_pupil_mm = apex_to_pupil_mm

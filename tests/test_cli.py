@@ -1,0 +1,94 @@
+"""The command line as a user runs it: real processes, real clock."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+OCTBOT = [sys.executable, "-m", "octbot"]
+
+
+def test_serve_headless_runs_and_stops_after_its_duration() -> None:
+    r = subprocess.run(
+        [*OCTBOT, "serve", "--headless", "--duration", "3"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.strip().splitlines()
+    status = [ln for ln in lines if ln.startswith("t=")]
+    assert len(status) >= 2  # one a second
+    assert "overruns=" in status[-1] and "mode=pupil+aiming" in status[-1]
+    assert any(s in status[-1] for s in ("TrackEye", "TrackPupil"))
+    assert "stopped after" in lines[-1]
+
+
+def test_serve_shuts_down_cleanly_on_sigint() -> None:
+    p = subprocess.Popen(
+        [*OCTBOT, "serve", "--headless"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        time.sleep(2.5)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=20)
+    finally:
+        p.kill()
+    assert p.returncode == 0, err
+    assert "stopped after" in out
+    assert "Traceback" not in err
+
+
+def test_every_subcommand_has_help() -> None:
+    for sub in ([], ["serve"], ["experiment"], ["bench"]):
+        r = subprocess.run([*OCTBOT, *sub, "--help"], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "usage" in r.stdout
+
+
+def test_experiment_command_writes_metrics(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [*OCTBOT, "experiment", "step", "--mode", "pupil", "--seed", "3", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["experiment"] == "step" and m["mode"] == "pupil" and m["seed"] == 3
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == m
+
+
+def test_bench_loop_prints_its_json_line() -> None:
+    r = subprocess.run(
+        [*OCTBOT, "bench", "loop", "--json", "--seconds", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    for key in (
+        "bench",
+        "cycles",
+        "missed",
+        "period_ms",
+        "jitter_p50_ms",
+        "jitter_p99_ms",
+        "jitter_max_ms",
+        "step_us_p99",
+    ):
+        assert key in m
+    assert m["bench"] == "loop" and m["cycles"] > 100
+
+
+def test_bad_arguments_are_one_line_errors() -> None:
+    r = subprocess.run([*OCTBOT, "bench", "nope"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "unknown benchmark" in r.stderr
+    r = subprocess.run(
+        [*OCTBOT, "serve", "--duration", "-1"], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 2 and r.stderr.count("\n") == 1

@@ -1,0 +1,115 @@
+"""The whole simulated rig in virtual time: it aligns, it withdraws on faults and on commands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from octbot import config
+from octbot.clock import LoopClock, run_virtual
+from octbot.daemon import Daemon
+
+
+def _run(cfg: config.Config, script):  # type: ignore[no-untyped-def]
+    async def main():  # type: ignore[no-untyped-def]
+        d = Daemon(cfg, LoopClock())
+        await d.start()
+        try:
+            return await script(d)
+        finally:
+            await d.stop()
+
+    return run_virtual(main)
+
+
+async def _until(d: Daemon, t_s: float) -> None:
+    await d.clock.sleep_until(t_s)
+
+
+def test_simulated_rig_aligns_from_recovery(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        states = []
+        for k in range(1, 40):
+            await _until(d, k * 0.1)
+            states.append(d.state.control.get().state)  # type: ignore[union-attr]
+        lateral, axial = d.rig.world.errors(d.clock.now())  # type: ignore[union-attr]
+        return states, lateral, axial, d.loop.stats
+
+    states, lateral, axial, stats = _run(cfg, script)
+    assert states[0] == "Recovery" or states[0] == "TrackEye"
+    assert "TrackEye" in states and states[-1] == "TrackPupil"
+    assert np.hypot(*lateral) < 0.1 and abs(axial) < 0.5
+    assert stats.missed == 0
+
+
+def test_same_seed_same_trajectory(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await _until(d, 3.0)
+        return [c[1].tolist() for c in d.rig.robot.commands]  # type: ignore[attr-defined]
+
+    assert _run(cfg, script) == _run(cfg, script)
+    other = config.replace(cfg, sim={"seed": 2})
+    assert _run(other, script) != _run(cfg, script)
+
+
+@pytest.mark.parametrize("device", ["eye_camera_left", "pupil_cameras", "ref_arm", "galvo"])
+def test_a_failing_device_withdraws_the_rig_and_is_reported(
+    cfg: config.Config, device: str
+) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await _until(d, 4.0)
+        before = d.state.control.get().state  # type: ignore[union-attr]
+        dev = next(x for x in d.rig.devices if x.name == device)
+        dev.inject_fault("cable pulled")  # type: ignore[attr-defined]
+        await _until(d, 8.0)
+        fb = d.state.robot.get()
+        return before, d.state.control.get(), d.state.faults, fb.position_mm  # type: ignore[union-attr]
+
+    before, status, faults, pos = _run(cfg, script)
+    assert before == "TrackPupil"
+    assert status.state == "Recovery" and not status.armed
+    assert any(device in f and "cable pulled" in f for f in faults)
+    assert np.allclose(pos, cfg.control.recovery_mm, atol=0.1)
+
+
+def test_emergency_stop_withdraws_and_disarms_until_reset(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await _until(d, 4.0)
+        d.command("stop")
+        with pytest.raises(ValueError, match="emergency stop is latched"):
+            d.command("arm")
+        await _until(d, 8.0)
+        stopped = d.state.control.get()
+        pos = d.state.robot.get().position_mm  # type: ignore[union-attr]
+        d.command("reset")
+        d.command("arm")
+        await _until(d, 12.0)
+        return stopped, pos, d.state.control.get()
+
+    stopped, pos, again = _run(cfg, script)
+    assert stopped.state == "Recovery" and not stopped.armed
+    assert np.allclose(pos, cfg.control.recovery_mm, atol=0.1)
+    assert again.state == "TrackPupil"
+
+
+def test_patient_leaving_withdraws(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await _until(d, 4.0)
+        d.rig.world.head.present = False  # type: ignore[union-attr]
+        await _until(d, 4.0 + cfg.control.eye_lost_after_s + 0.1)
+        return d.state.control.get()
+
+    assert _run(cfg, script).state == "Recovery"
+
+
+def test_commands_are_validated(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        d.command("mode", "eye")
+        with pytest.raises(ValueError, match="mode must be one of"):
+            d.command("mode", "turbo")
+        with pytest.raises(ValueError, match="unknown command"):
+            d.command("fly")
+        await _until(d, 5.0)
+        return d.state.control.get()
+
+    assert _run(cfg, script).state == "TrackEye"  # eye mode never enters TrackPupil

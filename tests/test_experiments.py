@@ -1,0 +1,101 @@
+"""The paper's protocols on the measurement-level simulator: regression tests of the issue's targets
+(they fail if the controller or the plant regresses) and of determinism."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from octbot import config
+from octbot.experiments import runner
+
+
+def _run(name: str, cfg: config.Config, mode: str, out: Path, **kw):  # type: ignore[no-untyped-def]
+    return runner.run(name, cfg, mode=mode, out_dir=out, **kw)
+
+
+def test_step_pupil_aiming_meets_the_paper(cfg: config.Config, tmp_path: Path) -> None:
+    m = _run("step", cfg, "pupil+aiming", tmp_path)
+    assert m["settling_ms"] <= 83.2
+    assert m["bandwidth_hz"] >= 9.7
+    assert (tmp_path / "step.png").stat().st_size > 10_000
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    for key in (
+        "experiment",
+        "mode",
+        "step_mm",
+        "lag_ms",
+        "rise_ms",
+        "bandwidth_hz",
+        "settling_ms",
+        "settling_bscans",
+        "safety",
+    ):
+        assert key in on_disk
+    assert set(on_disk["safety"]) >= {"max_axis_speed_mm_s", "workspace_exits", "min_standoff_mm"}
+
+
+@pytest.mark.parametrize("mode", ["eye", "pupil"])
+def test_step_eye_and_pupil_stay_robot_limited(
+    cfg: config.Config, tmp_path: Path, mode: str
+) -> None:
+    m = _run("step", cfg, mode, tmp_path)
+    assert 0.5 <= m["bandwidth_hz"] <= 2.0  # the paper: 1.1 Hz
+    assert 200 <= m["settling_ms"] <= 1000  # hundreds of ms
+    assert m["lag_ms"] >= cfg.sim.robot.lag_ms
+
+
+def test_same_seed_gives_identical_metrics(cfg: config.Config, tmp_path: Path) -> None:
+    _run("step", cfg, "pupil", tmp_path / "a")
+    _run("step", cfg, "pupil", tmp_path / "b")
+    a = (tmp_path / "a" / "metrics.json").read_bytes()
+    assert a == (tmp_path / "b" / "metrics.json").read_bytes()
+
+
+def test_alignment_in_pupil_mode_under_15_s(cfg: config.Config, tmp_path: Path) -> None:
+    m = _run("alignment", cfg, "pupil", tmp_path)
+    assert [p["name"] for p in m["positions"]] == ["A", "B", "C"]
+    for p in m["positions"]:
+        assert p["time_to_align_s"] < 15.0
+        assert p["total_s"] < 15.0
+        assert p["volume"]["usable"]
+    s = m["safety"]
+    assert s["max_axis_speed_mm_s"] <= 100.0
+    assert s["workspace_exits"] == 0
+    assert s["min_standoff_mm"] > cfg.min_standoff_mm
+
+
+def _short_pursuit(cfg: config.Config) -> config.Config:
+    # one velocity over a shorter run keeps the test quick; the full protocol is the command's
+    return config.replace(
+        cfg, experiments={"pursuit_velocities_mm_s": [30.0], "pursuit_distance_mm": 110.0}
+    )
+
+
+def test_pursuit_pupil_aiming_usable_eye_mode_not(cfg: config.Config, tmp_path: Path) -> None:
+    c = _short_pursuit(cfg)
+    pa = _run("pursuit", c, "pupil+aiming", tmp_path / "pa")
+    eye = _run("pursuit", c, "eye", tmp_path / "eye")
+    assert pa["runs"][0]["velocity_mm_s"] == 30.0
+    assert pa["runs"][0]["best_volume"]["usable"]
+    assert not eye["runs"][0]["best_volume"]["usable"]
+    assert pa["safety"]["max_axis_speed_mm_s"] <= 100.0
+
+
+def test_pursuit_with_a_csv_profile(cfg: config.Config, tmp_path: Path) -> None:
+    f = tmp_path / "p.csv"
+    f.write_text("t_s,x_mm,y_mm,z_mm\n0,0,0,0\n4,0,20,0\n")
+    m = _run("pursuit", cfg, "pupil+aiming", tmp_path / "out", profile=f)
+    assert len(m["runs"]) == 1 and m["runs"][0]["velocity_mm_s"] is None
+    assert m["runs"][0]["volumes"]
+
+
+def test_unknown_inputs_are_clear_errors(cfg: config.Config, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown experiment"):
+        _run("dance", cfg, "eye", tmp_path)
+    with pytest.raises(ValueError, match="mode must be one of"):
+        _run("step", cfg, "turbo", tmp_path)
+    with pytest.raises(ValueError, match="--profile applies"):
+        _run("step", cfg, "eye", tmp_path, profile=tmp_path / "x.csv")
