@@ -113,3 +113,26 @@ def test_commands_are_validated(cfg: config.Config) -> None:
         return d.state.control.get()
 
     assert _run(cfg, script).state == "TrackEye"  # eye mode never enters TrackPupil
+
+
+def test_simulator_commands_move_the_mannequin(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await _until(d, 4.0)
+        w = d.rig.world  # type: ignore[union-attr]
+        y0 = w.head.apex_mm("left", d.clock.now())[1]
+        d.command("motion", "pursuit:20")
+        await _until(d, 5.0)
+        y1 = w.head.apex_mm("left", d.clock.now())[1]
+        for bad in ("pursuit:fast", "pursuit:500", "wiggle"):
+            with pytest.raises(ValueError):
+                d.command("motion", bad)
+        d.command("motion", "stationary")
+        d.command("leave")
+        await _until(d, 6.0)
+        left = d.state.control.get()
+        return y1 - y0, left
+
+    dy, left = _run(cfg, script)
+    direction = np.array(cfg.sim.motion.pursuit_direction)
+    assert dy == pytest.approx(20.0 * direction[1] / np.linalg.norm(direction), rel=0.01)
+    assert left.state == "Recovery"

@@ -17,12 +17,15 @@ import sys
 from dataclasses import dataclass, field
 from typing import TextIO
 
+import numpy as np
+
 from octbot.clock import Clock
 from octbot.config import MODES, Config, ConfigError
 from octbot.control.controller import Controller
 from octbot.control.loop import ControlLoop, OperatorInputs
 from octbot.control.safety import SafetySupervisor
 from octbot.hw.protocols import Device, GalvoOffsets, ReferenceArm, Robot
+from octbot.sim import motion
 from octbot.sim.devices import SimEyeCamera, SimGalvo, SimPupilCameras, SimRefArm, SimRobot
 from octbot.sim.world import SimWorld
 from octbot.state import SharedState
@@ -91,7 +94,11 @@ class Daemon:
 
     # ------------------------------------------------------------------------------ commands
     def command(self, name: str, value: str | None = None) -> None:
-        """The one validated path for operator commands (command line, console)."""
+        """The one validated path for operator commands (command line, console).
+
+        arm · withdraw · stop (emergency: withdraw and disarm, latched) · reset (the latch) ·
+        mode MODE · and, on the simulated rig only, motion PROFILE (stationary | step | physiologic
+        | pursuit:V with V in mm/s) · leave (the patient walks away) · return."""
         match name:
             case "arm":
                 self.ops.arm()
@@ -105,8 +112,52 @@ class Daemon:
                 if value not in MODES:
                     raise ValueError(f"mode must be one of {', '.join(MODES)}, got {value!r}")
                 self.ops.mode = value
+            case "motion" | "leave" | "return":
+                self._sim_command(name, value)
             case _:
                 raise ValueError(f"unknown command {name!r}")
+
+    def _sim_command(self, name: str, value: str | None) -> None:
+        world = self.rig.world
+        if world is None:
+            raise ValueError(f"'{name}' acts on the simulated mannequin; this rig is real")
+        head = world.head
+        t = self.clock.now()
+        if name == "leave":
+            head.present = False
+            return
+        if name == "return":
+            head.present = True
+            return
+        # a new profile starts from where the head is now
+        here = head.position_mm + head.profile.displacement_mm(t)
+        m = self.cfg.sim.motion
+        kind, _, arg = (value or "").partition(":")
+        profile: motion.MotionProfile
+        match kind:
+            case "stationary":
+                profile = motion.Stationary()
+            case "step":
+                profile = motion.Step(m.step_mm, "xyz".index(m.step_axis), t)
+            case "physiologic":
+                profile = motion.Physiologic.from_config(m, world.rng(5))
+                profile.onset_s = t
+            case "pursuit":
+                try:
+                    v = float(arg) if arg else m.pursuit_velocity_mm_s
+                except ValueError:
+                    raise ValueError(f"pursuit speed must be a number, got {arg!r}") from None
+                if not 0 < v <= 100:
+                    raise ValueError(f"pursuit speed must be in (0, 100] mm/s, got {v}")
+                profile = motion.Pursuit(v, m.pursuit_distance_mm,
+                                         np.array(m.pursuit_direction), t)
+            case _:
+                raise ValueError(
+                    "motion must be stationary, step, physiologic or pursuit:V, "
+                    f"got {value!r}"
+                )
+        head.position_mm = here
+        head.profile = profile
 
     def report_fault(self, message: str) -> None:
         if message in self.state.faults:

@@ -91,6 +91,33 @@ class ControlStatus:
     overruns: int
 
 
+@dataclass(frozen=True)
+class BScanImage:
+    """A processed B-scan for display: `image_u8` is depth × lateral (rows = depth from the top of
+    the OCT window), log magnitude mapped to 0..255 over `db_range`."""
+
+    t_s: float
+    kind: str  # "raster" | "cross-y" | "cross-z"
+    index: int  # B-scan number within its volume or cross
+    image_u8: NDArray[np.uint8]
+    width_mm: float
+    depth_mm: float
+    db_range: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class VolumeImages:
+    """The last acquired volume's en-face maximum-intensity projection and its middle B-scan."""
+
+    t_s: float
+    mip_u8: NDArray[np.uint8]  # slow axis × fast axis
+    middle_bscan_u8: NDArray[np.uint8]  # depth × lateral
+    width_mm: float
+    height_mm: float
+    depth_mm: float
+    metrics: dict[str, float]
+
+
 @dataclass
 class Stamped(Generic[S]):
     seq: int
@@ -141,6 +168,8 @@ class SharedState:
     galvo: Slot[GalvoState] = field(default_factory=lambda: Slot("galvo"))
     stage: Slot[StageState] = field(default_factory=lambda: Slot("stage"))
     control: Slot[ControlStatus] = field(default_factory=lambda: Slot("control", history=2500))
+    bscan: Slot[BScanImage] = field(default_factory=lambda: Slot("bscan"))
+    volume: Slot[VolumeImages] = field(default_factory=lambda: Slot("volume"))
     health: dict[str, DeviceHealth] = field(default_factory=dict)
     faults: list[str] = field(default_factory=list)
 

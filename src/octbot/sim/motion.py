@@ -98,9 +98,10 @@ class Physiologic:
 
     def displacement_mm(self, t_s: float) -> Vec:
         out = np.zeros(3)
+        t = t_s - self.onset_s
         for hz, amp, d, phase in self.components:
             # sin(phase) is subtracted so the displacement starts at zero.
-            out += d * amp * (math.sin(2 * math.pi * hz * t_s + phase) - math.sin(phase))
+            out += d * amp * (math.sin(2 * math.pi * hz * t + phase) - math.sin(phase))
         return out
 
 
