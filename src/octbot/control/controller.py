@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from octbot.config import Config
+from octbot.control.aiming import AimingCompensator
 from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
 from octbot.control.safety import Command, SafetySupervisor
 from octbot.control.state_machine import TrackingState, next_state
@@ -74,8 +74,7 @@ class Controller:
         self._apex_to_pupil = np.array([c.apex_to_pupil_mm, 0.0, 0.0])
         self._recovery = np.array(c.recovery_mm)
         self._aligned_since: float | None = None
-        # recent robot feedback (t, position): where the scanner was when a pupil frame was taken
-        self._robot_history: deque[tuple[float, Vec]] = deque(maxlen=128)
+        self.aiming = AimingCompensator()
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None]:
@@ -131,15 +130,15 @@ class Controller:
             assert robot is not None
             self.trajectory.reset(robot.position_mm)
             self.supervisor.reset(robot.position_mm)
-        if (
-            robot is not None
-            and _finite(robot.position_mm)
-            and (not self._robot_history or robot.t_s > self._robot_history[-1][0])
-        ):
-            self._robot_history.append((robot.t_s, robot.position_mm))
+        if robot is not None and _finite(robot.position_mm):
+            self.aiming.add_robot(robot.t_s, robot.position_mm)
 
         eye_found, nearest_x = self._take_eye_samples(inp)
         p = self._pupil_error(inp)
+        if p is None:
+            self.aiming.reset_eye()
+        else:
+            self.aiming.add_pupil(inp.pupil[1].t_s, p)  # type: ignore[index]
         use_pupil = inp.mode != "eye"
         pupil_near = p is not None and math.hypot(p[1], p[2]) <= c.pupil_near_mm
         armed = inp.armed and fault is None
@@ -175,8 +174,16 @@ class Controller:
                 nearest_x = apex_x if nearest_x is None else min(nearest_x, apex_x)
                 if inp.mode == "pupil+aiming":
                     aim = p
-                    if c.aiming_latency_compensation:
-                        aim = p - self._scanner_motion_since(inp, robot)  # type: ignore[arg-type]
+                    if c.aiming_latency_compensation and robot is not None:
+                        aim = self.aiming.compensate(
+                            p,
+                            inp.pupil[1].t_s,  # type: ignore[index]
+                            inp.t_s,
+                            robot.t_s,
+                            robot.position_mm,
+                            robot.velocity_mm_s,
+                            c.period_s,
+                        )
                     galvo, stage = aiming(aim, c.stage_neutral_mm)
 
         aligned = self._aligned(inp.t_s, error, inp.mode)
@@ -193,30 +200,6 @@ class Controller:
             error_mm=error,
             eye_x_mm=nearest_x,
         )
-
-    def _robot_at(self, t_s: float) -> Vec | None:
-        """The robot's measured position at `t_s`, interpolated in its recent feedback."""
-        h = self._robot_history
-        if not h or t_s < h[0][0]:
-            return None
-        for i in range(len(h) - 1, 0, -1):
-            t1, p1 = h[i]
-            t0, p0 = h[i - 1]
-            if t0 <= t_s <= t1:
-                return p0 + (p1 - p0) * ((t_s - t0) / (t1 - t0))
-        return h[-1][1]
-
-    def _scanner_motion_since(self, inp: ControlInput, robot: RobotFeedback) -> Vec:
-        """How far the scanner will have moved between the pupil frame's capture and the middle of
-        the coming cycle (the galvos hold this offset for one cycle, so aiming at its midpoint
-        halves the error from the scanner's motion during it): the latest feedback extrapolated
-        with its velocity, minus the position at capture."""
-        assert inp.pupil is not None
-        at_capture = self._robot_at(inp.pupil[1].t_s)
-        if at_capture is None:
-            return np.zeros(3)
-        ahead_s = inp.t_s - robot.t_s + 0.5 * self.cfg.control.period_s
-        return robot.position_mm + robot.velocity_mm_s * ahead_s - at_capture
 
     def _aligned(self, t_s: float, error: Vec | None, mode: str) -> bool:
         """Aligned: in the mode's final state with the controller's own error within tolerance

@@ -100,8 +100,15 @@ class Session:
                 self.progress.update(t - last_progress)
                 last_progress = t
 
+    def _check_alive(self) -> None:
+        """An experiment on a dead control loop would score a scanner that never moved: fail."""
+        t = self.daemon.loop_task
+        if t.done() and not t.cancelled() and t.exception() is not None:
+            raise RuntimeError(f"the control loop failed: {t.exception()!r}") from t.exception()
+
     async def sleep(self, dt_s: float) -> None:
         await self.clock.sleep_until(self.now + dt_s)
+        self._check_alive()
 
     async def wait_for(
         self, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.004
