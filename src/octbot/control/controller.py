@@ -13,7 +13,6 @@ The safety supervisor then checks the command, and `accept()` takes back what ac
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -70,6 +69,8 @@ class Controller:
         )
         self.average = MovingAverage(c.moving_average)
         self._seen: dict[int, int] = {}  # camera index -> last sequence number taken
+        # camera index -> (capture time, target eye usable, nearest cornea x) of its last estimate
+        self._judged: dict[int, tuple[float, bool, float | None]] = {}
         self._standoff = np.array([c.working_distance_mm, 0.0, 0.0])
         self._apex_to_pupil = np.array([c.apex_to_pupil_mm, 0.0, 0.0])
         self._recovery = np.array(c.recovery_mm)
@@ -79,7 +80,8 @@ class Controller:
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None]:
         """Push new estimates of the target eye into the moving average; report whether the eye is
-        found (a fresh estimate) and the nearest cornea's x seen in fresh estimates."""
+        found (a fresh, finite estimate) and the nearest cornea's x in fresh estimates. Each
+        estimate is judged once, when it first appears (cameras run at 19 fps, the loop at 250)."""
         c = self.cfg.control
         found = False
         nearest: float | None = None
@@ -87,18 +89,19 @@ class Controller:
             if item is None:
                 continue
             seq, est = item
-            fresh = inp.t_s - est.t_s <= c.eye_lost_after_s
-            target = est.eye(c.target_eye)
-            other = est.eye("right" if c.target_eye == "left" else "left")
             if self._seen.get(cam) != seq:
                 self._seen[cam] = seq
-                if _finite(target):
+                target = est.eye(c.target_eye)
+                other = est.eye("right" if c.target_eye == "left" else "left")
+                target_ok = _finite(target)
+                if target_ok:
                     self.average.push(np.asarray(target))
-            if fresh and _finite(target):
-                found = True
-            for e in (target, other):
-                if fresh and _finite(e):
-                    x = float(e[0])  # type: ignore[index]
+                xs = [float(e[0]) for e in (target, other) if e is not None and _finite(e)]
+                self._judged[cam] = (est.t_s, target_ok, min(xs) if xs else None)
+            t_capture, target_ok, x = self._judged[cam]
+            if inp.t_s - t_capture <= c.eye_lost_after_s:
+                found = found or target_ok
+                if x is not None:
                     nearest = x if nearest is None else min(nearest, x)
         return found, nearest
 
@@ -226,4 +229,14 @@ class Controller:
             return None
         safe = self.supervisor.check(inp.t_s, out.command, out.eye_x_mm)
         self.trajectory.accept(safe.robot_mm, out.command.robot_mm)
-        return dataclasses.replace(out, command=safe)
+        return ControlOutput(
+            safe,
+            out.state,
+            out.mode,
+            out.armed,
+            out.aligned,
+            out.fault,
+            out.setpoint_mm,
+            out.error_mm,
+            out.eye_x_mm,
+        )

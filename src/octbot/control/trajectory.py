@@ -59,7 +59,7 @@ class TrajectoryGenerator:
         continues from there with the velocity implied by the step."""
         assert self.position_mm is not None
         sent = np.asarray(sent_mm, dtype=float)
-        if np.array_equal(sent, proposed_mm):
+        if sent.tolist() == proposed_mm.tolist():
             self.velocity_mm_s = np.array(self._out.new_velocity)
             self.acceleration_mm_s2 = np.array(self._out.new_acceleration)
         else:
