@@ -91,6 +91,7 @@ class Daemon:
         self.loop.on_fault = self.report_fault
         self._tasks: list[asyncio.Task[None]] = []
         self.stopping = asyncio.Event()
+        self.t_start_s = 0.0
 
     # ------------------------------------------------------------------------------ commands
     def command(self, name: str, value: str | None = None) -> None:
@@ -183,6 +184,7 @@ class Daemon:
 
     # ---------------------------------------------------------------------------------- run
     async def start(self) -> None:
+        self.t_start_s = self.clock.now()
         for dev in self.rig.devices:
             await dev.connect()
             task = asyncio.create_task(dev.run(self.state), name=f"device:{dev.name}")
@@ -230,7 +232,7 @@ class Daemon:
         s = self.state.control.get()
         stats = self.loop.stats
         if s is None:
-            return f"t={self.clock.now():7.2f} s  waiting for robot feedback"
+            return f"t={self.clock.now() - self.t_start_s:7.2f} s  waiting for robot feedback"
         err = s.error_mm
         if err is None:
             lat, ax = "--", "--"
@@ -238,7 +240,7 @@ class Daemon:
             lat, ax = f"{math.hypot(err[1], err[2]):.3f}", f"{abs(err[0]):.3f}"
         fault = f"  fault: {s.fault}" if s.fault else ""
         return (
-            f"t={s.t_s:7.2f} s  {s.state:<10}  mode={s.mode:<12}  "
+            f"t={s.t_s - self.t_start_s:7.2f} s  {s.state:<10}  mode={s.mode:<12}  "
             f"{'armed' if s.armed else 'disarmed':<8}  {'aligned' if s.aligned else '':<7}  "
             f"err lat={lat} mm ax={ax} mm  overruns={stats.missed}  "
             f"interventions={s.interventions}{fault}"
