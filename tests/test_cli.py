@@ -92,3 +92,18 @@ def test_bad_arguments_are_one_line_errors() -> None:
         [*OCTBOT, "serve", "--duration", "-1"], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 2 and r.stderr.count("\n") == 1
+
+
+def test_calibrate_cameras_writes_poses_into_a_config(tmp_path: Path) -> None:
+    cfg_file = tmp_path / "rig.toml"
+    cfg_file.write_text('[control]\nmode = "pupil"\n')
+    r = subprocess.run([*OCTBOT, "calibrate", "cameras", "--config", str(cfg_file),
+                        "--write", str(cfg_file)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    from octbot import config
+
+    c = config.load(cfg_file)
+    assert c.control.mode == "pupil"  # the file's other keys are kept
+    for side, y in (("left", -250.0), ("right", 250.0)):
+        pose = getattr(c.sim.eye_camera, side)
+        assert abs(pose.position_mm[1] - y) < 1.0 and abs(pose.position_mm[0] - 150.0) < 1.0

@@ -136,3 +136,18 @@ def test_simulator_commands_move_the_mannequin(cfg: config.Config) -> None:
     direction = np.array(cfg.sim.motion.pursuit_direction)
     assert dy == pytest.approx(20.0 * direction[1] / np.linalg.norm(direction), rel=0.01)
     assert left.state == "Recovery"
+
+
+def test_image_sensors_drive_the_same_daemon(cfg: config.Config) -> None:
+    """sim.sensors = "image": rendered cameras and the image trackers behind the same interfaces."""
+    c = config.replace(cfg, sim={"sensors": "image"})
+
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await _until(d, 0.6)
+        return d.state.control.get(), d.state.eye_left.get()
+
+    status, eye = _run(c, script)
+    assert eye is not None and eye.left_mm is not None
+    truth = np.array(cfg.sim.head.position_mm) + np.array([0.0, -cfg.sim.head.ipd_mm / 2, 0.0])
+    assert np.linalg.norm(eye.left_mm - truth) < 2.0
+    assert status.state in ("TrackEye", "TrackPupil")

@@ -99,3 +99,17 @@ def test_unknown_inputs_are_clear_errors(cfg: config.Config, tmp_path: Path) -> 
         _run("step", cfg, "turbo", tmp_path)
     with pytest.raises(ValueError, match="--profile applies"):
         _run("step", cfg, "eye", tmp_path, profile=tmp_path / "x.csv")
+
+
+def test_tracking_experiment_table_one(cfg: config.Config, tmp_path: Path) -> None:
+    m = _run("tracking", cfg, "pupil", tmp_path)
+    assert set(m["eye"]) == {"left", "right"}
+    keys = {"lateral_precision_um", "axial_precision_um", "lateral_accuracy_um",
+            "axial_accuracy_um"}
+    assert set(m["pupil"]) == keys and set(m["eye"]["left"]) == keys
+    # the paper's Table I accuracies, which the simulator must at least match
+    assert m["pupil"]["lateral_accuracy_um"] <= 12 and m["pupil"]["axial_accuracy_um"] <= 170
+    for side in ("left", "right"):
+        assert m["eye"][side]["lateral_accuracy_um"] <= 280
+        assert m["eye"][side]["axial_accuracy_um"] <= 580
+    assert (tmp_path / "tracking.png").exists()

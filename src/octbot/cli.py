@@ -81,21 +81,82 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------- bench
-def cmd_bench(args: argparse.Namespace) -> int:
-    from octbot.bench import loop as bench_loop
+BENCHES = ("loop", "pupil", "eye")
 
+
+def cmd_bench(args: argparse.Namespace) -> int:
     cfg = _load(args)
     match args.name:
         case "loop":
+            from octbot.bench import loop as bench_loop
+
             result = bench_loop.run(cfg, seconds=args.seconds)
+        case "pupil":
+            from octbot.bench import pupil as bench_pupil
+
+            result = bench_pupil.run()
+        case "eye":
+            from octbot.bench import eye as bench_eye
+
+            result = bench_eye.run()
         case _:
-            raise ConfigError(f"unknown benchmark {args.name!r} (available: loop)")
+            raise ConfigError(
+                f"unknown benchmark {args.name!r} (available: {', '.join(BENCHES)})"
+            )
     if args.json:
         print(json.dumps(result))
     else:
         for k, v in result.items():
             print(f"{k:>16}: {v}")
     return 0
+
+
+# ------------------------------------------------------------------------------------ calibrate
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    cfg = _load(args)
+    match args.what:
+        case "cameras":
+            from octbot.sim.calibration_sim import calibrate_sim_cameras
+
+            cals = calibrate_sim_cameras(cfg, seed=cfg.sim.seed)
+            lines = []
+            for side, cal in cals.items():
+                print(
+                    f"{side}: position_mm={_toml_vec(cal.position_mm)} "
+                    f"look_at_mm={_toml_vec(cal.look_at_mm)} "
+                    f"rms_px={cal.rms_px:.3f} views={cal.views}",
+                    file=sys.stderr,
+                )
+                lines.append(f"[sim.eye_camera.{side}]")
+                lines.append(f"position_mm = {_toml_vec(cal.position_mm)}")
+                lines.append(f"look_at_mm = {_toml_vec(cal.look_at_mm)}")
+                lines.append("")
+            _write_section(args.write, "\n".join(lines))
+    return 0
+
+
+def _toml_vec(v: object) -> str:
+    return "[" + ", ".join(f"{float(x):.3f}" for x in v) + "]"  # type: ignore[attr-defined]
+
+
+def _write_section(path: Path | None, text: str) -> None:
+    """Print the calibrated keys as TOML, or write them to a config file (its other keys kept;
+    tables of the same name replaced)."""
+    if path is None:
+        print(text)
+        return
+    old = path.read_text() if path.exists() else ""
+    heads = {ln.strip() for ln in text.splitlines() if ln.startswith("[")}
+    kept, skip = [], False
+    for ln in old.splitlines():
+        if ln.startswith("["):
+            skip = ln.strip() in heads
+        if not skip:
+            kept.append(ln)
+    merged = ("\n".join(kept).rstrip() + "\n\n" if kept else "") + text
+    config_mod.loads_check(merged, str(path))
+    path.write_text(merged)
+    print(f"wrote {path}", file=sys.stderr)
 
 
 # ----------------------------------------------------------------------------------------- main
@@ -113,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_serve)
 
     e = sub.add_parser("experiment", help="run one of the paper's protocols in virtual time")
-    e.add_argument("name", choices=["step", "pursuit", "alignment", "physiologic"])
+    e.add_argument("name", choices=["tracking", "step", "pursuit", "alignment", "physiologic"])
     e.add_argument("--mode", choices=MODES)
     e.add_argument("--config", type=Path)
     e.add_argument("--seed", type=int)
@@ -122,11 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_experiment)
 
     b = sub.add_parser("bench", help="a measured benchmark; --json prints one JSON line")
-    b.add_argument("name", help="loop")
+    b.add_argument("name", help=" | ".join(BENCHES))
     b.add_argument("--json", action="store_true")
     b.add_argument("--config", type=Path)
     b.add_argument("--seconds", type=float, default=20.0, help="how long to run (loop)")
     b.set_defaults(func=cmd_bench)
+
+    c = sub.add_parser("calibrate", help="calibrate the rig and write the result into a config")
+    c.add_argument("what", choices=["cameras"])
+    c.add_argument("--config", type=Path)
+    c.add_argument("--write", type=Path, help="config file to write the result into")
+    c.set_defaults(func=cmd_calibrate)
     return p
 
 

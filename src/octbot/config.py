@@ -173,6 +173,53 @@ class PupilCameraConfig:
 
 
 @dataclass(frozen=True)
+class ImageSimConfig:
+    """The image-level simulation (`sim.sensors = "image"`): rendered cameras and image trackers
+    (values, units and sources in `[sim.image]` of sim.toml)."""
+
+    eye_width_px: int = _f(ge=0)
+    eye_height_px: int = _f(ge=0)
+    depth_baseline_mm: float = _f(ge=0)
+    depth_subpixel: float = _f(ge=0)
+    depth_noise_cell_px: int = _f(ge=0)
+    depth_unit_mm: float = _f(ge=0)
+    ir_noise_dn: float = _f(ge=0)
+    ir_blur_px: float = _f(ge=0)
+    ir_gain: float = _f(ge=0)
+    wall_x_mm: float = _f(ge=0)
+    face_half_width_mm: float = _f(ge=0)
+    face_half_height_mm: float = _f(ge=0)
+    scanner_box_min_mm: Vec3
+    scanner_box_max_mm: Vec3
+    aruco_dictionary: str
+    aruco_id: int = _f(ge=0)
+    aruco_size_mm: float = _f(ge=0)
+    inline_width_px: int = _f(ge=0)
+    inline_height_px: int = _f(ge=0)
+    inline_aperture_mm: float = _f(ge=0)
+    offset_width_px: int = _f(ge=0)
+    offset_height_px: int = _f(ge=0)
+    offset_pixel_um: float = _f(ge=0)
+    offset_focal_mm: float = _f(ge=0)
+    offset_aperture_mm: float = _f(ge=0)
+    offset_position_mm: Vec3
+    full_well_e: float = _f(ge=0)
+    read_noise_e: float = _f(ge=0)
+    exposure: float = _f(ge=0)
+    pupil_radius_mm: float = _f(ge=0)
+    iris_radius_mm: float = _f(ge=0)
+    cornea_radius_mm: float = _f(ge=0)
+    rotation_centre_mm: float = _f(ge=0)
+    fissure_half_width_mm: float = _f(ge=0)
+    fissure_half_height_mm: float = _f(ge=0)
+    ring_light_radius_mm: float = _f(ge=0)
+    ring_light_leds: int = _f(ge=0)
+    blink_interval_s: float = _f(ge=0)
+    blink_duration_s: float = _f(ge=0)
+    pupil_far_mm: float = _f(ge=0)
+
+
+@dataclass(frozen=True)
 class SimConfig:
     seed: int = _f(ge=0)
     sensors: Literal["measurement", "image"]
@@ -184,6 +231,7 @@ class SimConfig:
     scanner: ScannerConfig
     eye_camera: EyeCameraConfig
     pupil_camera: PupilCameraConfig
+    image: ImageSimConfig
 
 
 # -------------------------------------------------------------------------------- scan / scoring
@@ -372,6 +420,16 @@ def _check_consistency(cfg: Config, source: str) -> None:
         raise ConfigError(f"{source}: 'sim.eye_camera.min_depth_mm' must be below max_depth_mm")
     if not cfg.experiments.pursuit_velocities_mm_s:
         raise ConfigError(f"{source}: 'experiments.pursuit_velocities_mm_s' is empty")
+
+
+def loads_check(text: str, source: str) -> Config:
+    """Validate TOML text as a config file would be (before writing one)."""
+    try:
+        user = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    _check_keys(Config, user, "", source)
+    return from_dict(_merge(builtin_toml(), user), source)
 
 
 def from_dict(data: dict[str, Any], source: str = "<built-in>") -> Config:

@@ -20,7 +20,7 @@ from typing import TextIO
 import numpy as np
 
 from octbot.clock import Clock
-from octbot.config import MODES, Config, ConfigError
+from octbot.config import MODES, Config
 from octbot.control.controller import Controller
 from octbot.control.loop import ControlLoop, OperatorInputs
 from octbot.control.safety import SafetySupervisor
@@ -58,10 +58,14 @@ def build_rig(cfg: Config, clock: Clock) -> Rig:
                 SimPupilCameras(world, clock, rng_index=4),
             ]
         case "image":
-            raise ConfigError(
-                f"{cfg.source}: 'sim.sensors' = 'image' needs the rendered cameras and image "
-                "trackers, which are not built yet; use 'measurement'"
-            )
+            # rendered D415s and pupil cameras with the paper's image trackers behind them
+            from octbot.sim.image_devices import ImageEyeCamera, ImagePupilCameras
+
+            sensors = [
+                ImageEyeCamera(world, clock, "left", rng_index=2),
+                ImageEyeCamera(world, clock, "right", rng_index=3),
+                ImagePupilCameras(world, clock, rng_index=4),
+            ]
     return Rig(
         SimRobot(world, clock), SimGalvo(world, clock), SimRefArm(world, clock), sensors, world
     )

@@ -11,7 +11,7 @@ from octbot.config import MODES, Config
 from octbot.experiments import plots, protocols
 from octbot.experiments.harness import volume_duration_s
 
-NAMES = ("step", "pursuit", "alignment", "physiologic")
+NAMES = ("tracking", "step", "pursuit", "alignment", "physiologic")
 
 
 def run(
@@ -23,9 +23,9 @@ def run(
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if profile is not None and name != "pursuit":
         raise ValueError("--profile applies to the pursuit experiment")
-    if cfg.sim.sensors != "measurement":
-        raise ValueError("sim.sensors = 'image' is not built yet; use 'measurement'")
     match name:
+        case "tracking":
+            return _tracking(cfg, out_dir)
         case "step":
             result, data = run_virtual(protocols.step(cfg, mode))
         case "pursuit":
@@ -34,6 +34,7 @@ def run(
             result, data = run_virtual(protocols.alignment(cfg, mode))
         case "physiologic":
             result, data = run_virtual(protocols.physiologic(cfg, mode))
+    result["sensors"] = cfg.sim.sensors
     result["seed"] = cfg.sim.seed
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -43,4 +44,25 @@ def run(
         plots.runs_plot(
             out_dir / f"{name}.png", data["runs"], f"{name}, mode {mode}", volume_duration_s(cfg)
         )
+    return result
+
+
+def _tracking(cfg: Config, out_dir: Path) -> dict[str, Any]:
+    """Table I (paper §IV-A): the rendered cameras and the image trackers, the head on a stage. The
+    scanner stays put (away for the eye trackers, aligned at the working distance for the pupil
+    tracker), so the safety block records a scanner at rest."""
+    from octbot.tracking import table1
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = table1.run(cfg, plot_path=out_dir / "tracking.png", seed=cfg.sim.seed)
+    result: dict[str, Any] = {"experiment": "tracking", **table}
+    result["safety"] = {
+        "max_axis_speed_mm_s": 0.0,
+        "workspace_exits": 0,
+        "min_standoff_mm": cfg.sim.scanner.working_distance_mm,
+        "configured_min_standoff_mm": cfg.min_standoff_mm,
+    }
+    result["sensors"] = "image"
+    result["seed"] = cfg.sim.seed
+    (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     return result

@@ -1,0 +1,1 @@
+"""Image trackers (eye, pupil) and camera calibration. Nothing here imports the simulator."""

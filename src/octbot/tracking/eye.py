@@ -1,0 +1,294 @@
+"""The fixed-base eye tracker (paper §III-B1): per RGB-D camera, find the face and the designated
+eye's landmarks in the IR image, take the mean 3D position of the depth pixels bounded by those
+landmarks (deprojected with the camera's intrinsics; the D415 computes depth from its left IR
+imager's viewpoint, so IR pixels and depth pixels coincide), and carry it into the robot frame
+with the camera's calibrated pose.
+
+Detector choice. The paper used OpenFace 2.0, whose landmark models are not shipped by any wheel
+we can install. The detector must ship its model inside a package (nothing is downloaded at run
+time), which leaves:
+  * mediapipe 0.10.21 — ships face-mesh models, but pulls jax and a non-headless OpenCV that
+    clashes with opencv-python-headless (two cv2 builds in one environment);
+  * OpenCV 5.x headless — ships no Haar cascades any more;
+  * `opencv-python-headless<5` — ships the Viola–Jones Haar cascades in `cv2.data.haarcascades`
+    (frontal face, eye), no extra dependency, and the same wheel gives us cv2.aruco for the
+    calibration and the image operations of the pupil tracker.
+We take the last: Haar frontal-face, then the Haar eye cascade inside the designated half of the
+face, then a sub-pixel iris centre (the minimum of the eye region smoothed at the iris's scale);
+the landmarks are the eye-opening ellipse around it, scaled from the eye's detected size. Haar is
+slow on a full 848 × 480 frame (≈100 ms), so it runs on a 4× reduced image and, in video tracking
+mode (as OpenFace's), only in a window around the last face at ±25 % of its size. When the face
+detector fails because the scanner covers part of the face, the eye is still searched where the
+last face put it (for `occlusion_hold_frames` frames, and for as long as the eye is found there,
+the held face box following the eye): partial occlusion is tolerated, a face that is gone is
+"lost".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from octbot.camera import Array, Camera
+
+Box = tuple[int, int, int, int]  # x, y, width, height (pixels)
+Status = Literal["found", "lost"]
+
+
+def _cascade(name: str) -> cv2.CascadeClassifier:
+    path = cv2.data.haarcascades + name
+    c = cv2.CascadeClassifier(path)
+    if c.empty():  # pragma: no cover - a broken OpenCV install
+        raise RuntimeError(f"cannot load the Haar cascade {path}")
+    return c
+
+
+@dataclass(frozen=True)
+class EyeTrackerParams:
+    face_scale: int = 4  # the face is searched on a 4× reduced image (speed)
+    eye_scale: int = 2  # the eye on a 2× reduced face window
+    min_face_px: int = 96  # smallest face searched at full resolution (≈ 1.0 m away for a D415)
+    track_size_tolerance: float = 0.25  # video mode: face size within ±25 % of the last one
+    occlusion_hold_frames: int = 10  # frames the last face box is trusted when the face is hidden
+    min_iris_contrast_dn: float = 12.0  # iris darker than the eye's surroundings by this much
+    opening_half_width: float = 0.42  # eye-opening ellipse, in units of the eye box width
+    opening_half_height: float = 0.16
+    depth_outlier_mm: float = 12.0  # depth pixels this far from the median are not the eye
+    min_valid_fraction: float = 0.4  # fewer valid depth pixels than this: lost
+
+
+@dataclass(frozen=True)
+class EyeTrack:
+    """One camera's answer for one eye. `position_mm` (robot frame) is None when lost."""
+
+    status: Status
+    position_mm: Array | None = None
+    reason: str = ""
+    face_px: Box | None = None
+    eye_px: Box | None = None
+    centre_px: tuple[float, float] | None = None
+    landmarks_px: NDArray[np.float64] | None = None  # the eye-opening polygon (N, 2)
+    depth_pixels: int = 0
+
+
+def _lost(reason: str, **kw: object) -> EyeTrack:
+    return EyeTrack("lost", reason=reason, **kw)  # type: ignore[arg-type]
+
+
+def frame_problem(ir: object, depth: object, shape: tuple[int, int]) -> str | None:
+    """Why a frame cannot be tracked (wrong size or type, empty, black), or None."""
+    if not isinstance(ir, np.ndarray) or not isinstance(depth, np.ndarray):
+        return "no frame"
+    if ir.shape != shape or depth.shape != shape:
+        return f"frame of shape {ir.shape}/{depth.shape}, expected {shape}"
+    if ir.dtype != np.uint8 or depth.dtype != np.uint16:
+        return f"frame of type {ir.dtype}/{depth.dtype}, expected uint8/uint16"
+    if int(ir.max()) < 16:
+        return "black frame"
+    return None
+
+
+def landmark_mean_mm(
+    camera: Camera, depth_mm: NDArray[np.uint16], polygon_px: NDArray[np.float64],
+    depth_unit_mm: float = 1.0, outlier_mm: float = 12.0, min_valid_fraction: float = 0.4,
+) -> tuple[Array | None, int]:
+    """The mean 3D position (parent frame of `camera`) of the valid depth pixels inside the
+    landmark polygon, and how many pixels it used. Pixels without depth (0) and pixels more than
+    `outlier_mm` from the median (the scanner in front, the wall behind) are left out; None when
+    too few remain."""
+    rows, cols = depth_mm.shape
+    x0, y0 = np.floor(polygon_px.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(polygon_px.max(axis=0)).astype(int) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, cols), min(y1, rows)
+    if x1 <= x0 or y1 <= y0:
+        return None, 0
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    # fillPoly with 4 bits of sub-pixel precision: the mask follows the polygon, not its rounding
+    pts = np.round((polygon_px - (x0, y0)) * 16).astype(np.int32)
+    cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=4)
+    inside = mask.astype(bool)
+    z = depth_mm[y0:y1, x0:x1][inside].astype(np.float64) * depth_unit_mm
+    total = z.size
+    ok = z > 0
+    if total == 0 or not ok.any():
+        return None, 0
+    med = float(np.median(z[ok]))
+    ok &= np.abs(z - med) <= outlier_mm
+    if ok.sum() < min_valid_fraction * total:
+        return None, int(ok.sum())
+    vv, uu = np.nonzero(inside)
+    uv = np.column_stack([uu[ok] + x0, vv[ok] + y0]).astype(np.float64)
+    pts3 = camera.deproject(uv, z[ok])
+    return pts3.mean(axis=0), int(ok.sum())
+
+
+def iris_centre_px(grey: NDArray[np.uint8], box: Box) -> tuple[float, float, float] | None:
+    """Sub-pixel centre of the darkest iris-sized blob in the eye box: the minimum of the image
+    smoothed with a Gaussian of about the iris's radius (a blob detector at that scale), refined
+    by a quadratic fit of its 3 × 3 neighbourhood. Returns (u, v, contrast in counts)."""
+    x, y, w, h = box
+    rows, cols = grey.shape
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, cols), min(y + h, rows)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    roi = grey[y0:y1, x0:x1].astype(np.float32)
+    sigma = 0.05 * w  # ≈ 1.5 mm: the pupil's scale in an eye box ≈ 30 mm wide (at the iris's scale
+    # the dark lash line above it pulls the minimum up)
+    sm = cv2.GaussianBlur(roi, (0, 0), sigma)
+    # the eyebrow and lashes sit at the box's top; the iris in its middle
+    my0, my1 = int(0.25 * sm.shape[0]), int(0.8 * sm.shape[0])
+    mx0, mx1 = int(0.15 * sm.shape[1]), int(0.85 * sm.shape[1])
+    core = sm[my0:my1, mx0:mx1]
+    if core.size == 0:
+        return None
+    j, i = np.unravel_index(int(np.argmin(core)), core.shape)
+    j, i = j + my0, i + mx0
+    if not (0 < j < sm.shape[0] - 1 and 0 < i < sm.shape[1] - 1):
+        return None
+    du = _parabola_vertex(sm[j, i - 1], sm[j, i], sm[j, i + 1])
+    dv = _parabola_vertex(sm[j - 1, i], sm[j, i], sm[j + 1, i])
+    contrast = float(np.median(sm) - sm[j, i])
+    return x0 + i + du, y0 + j + dv, contrast
+
+
+def _parabola_vertex(a: float, b: float, c: float) -> float:
+    den = a - 2 * b + c
+    return 0.0 if den <= 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
+
+@dataclass
+class EyeTracker:
+    """The tracker of one eye camera (`camera`: intrinsics and pose in the robot frame)."""
+
+    camera: Camera
+    eye: Literal["left", "right"]  # the designated eye (paper: left camera → left eye)
+    params: EyeTrackerParams = field(default_factory=EyeTrackerParams)
+    depth_unit_mm: float = 1.0
+    _face: Box | None = field(default=None, init=False, repr=False)
+    _face_age: int = field(default=0, init=False, repr=False)
+    _eye_centre: tuple[float, float] | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._face_cascade = _cascade("haarcascade_frontalface_default.xml")
+        self._eye_cascade = _cascade("haarcascade_eye.xml")
+
+    def reset(self) -> None:
+        self._face = None
+        self._face_age = 0
+        self._eye_centre = None
+
+    # ---------------------------------------------------------------------------- detection
+    def find_face(self, grey: NDArray[np.uint8]) -> Box | None:
+        """The largest face (full-resolution box), searched near the last one first."""
+        p = self.params
+        s = p.face_scale
+        small = cv2.resize(grey, None, fx=1 / s, fy=1 / s, interpolation=cv2.INTER_AREA)
+        if self._face is not None:
+            x, y, w, h = (v / s for v in self._face)
+            pad = 0.4 * w
+            x0, y0 = int(max(x - pad, 0)), int(max(y - pad, 0))
+            x1 = int(min(x + w + pad, small.shape[1]))
+            y1 = int(min(y + h + pad, small.shape[0]))
+            lo = max(int(w * (1 - p.track_size_tolerance)), 20)
+            hi = int(w * (1 + p.track_size_tolerance)) + 1
+            found = self._face_cascade.detectMultiScale(
+                small[y0:y1, x0:x1], 1.12, 3, minSize=(lo, lo), maxSize=(hi, hi)
+            )
+            if len(found):
+                return self._largest(found, s, (x0, y0))
+        lo = max(p.min_face_px // s, 20)
+        found = self._face_cascade.detectMultiScale(small, 1.1, 4, minSize=(lo, lo))
+        if len(found):
+            return self._largest(found, s, (0, 0))
+        return None
+
+    @staticmethod
+    def _largest(found: NDArray[np.int32], s: int, off: tuple[int, int]) -> Box:
+        x, y, w, h = max(found.tolist(), key=lambda b: b[2] * b[3])
+        return ((x + off[0]) * s, (y + off[1]) * s, w * s, h * s)
+
+    def find_eye(self, grey: NDArray[np.uint8], face: Box) -> Box | None:
+        """The designated eye's box in the face's upper half, on the side where that eye appears
+        (the patient's left eye is on the image's right: the cameras face the patient)."""
+        x, y, w, h = face
+        left_half = self.eye == "right"
+        ex0 = x if left_half else x + w // 2
+        ex1 = x + w // 2 if left_half else x + w
+        ey0, ey1 = y + int(0.12 * h), y + int(0.62 * h)
+        rows, cols = grey.shape
+        ex0, ey0, ex1, ey1 = max(ex0, 0), max(ey0, 0), min(ex1, cols), min(ey1, rows)
+        if ex1 - ex0 < 16 or ey1 - ey0 < 16:
+            return None
+        s = self.params.eye_scale
+        roi = cv2.resize(grey[ey0:ey1, ex0:ex1], None, fx=1 / s, fy=1 / s,
+                         interpolation=cv2.INTER_AREA)
+        lo = max(int(0.14 * w / s), 12)
+        hi = int(0.4 * w / s) + 1
+        found = self._eye_cascade.detectMultiScale(roi, 1.08, 3, minSize=(lo, lo),
+                                                   maxSize=(hi, hi))
+        if not len(found):
+            return None
+        # the candidate nearest where a face's eye sits (≈ 40 % down, 30 % in from its side)
+        want = np.array([(x + (0.3 if left_half else 0.7) * w), y + 0.4 * h])
+        best = min(
+            found.tolist(),
+            key=lambda b: float(np.hypot(*(np.array([ex0 + (b[0] + b[2] / 2) * s,
+                                                      ey0 + (b[1] + b[3] / 2) * s]) - want))),
+        )
+        bx, by, bw, bh = best
+        return (ex0 + bx * s, ey0 + by * s, bw * s, bh * s)
+
+    def landmarks(self, centre: tuple[float, float], eye_box: Box, n: int = 24) -> Array:
+        """The eye-opening outline around the iris centre: an ellipse sized from the eye box (the
+        Haar eye box spans the eye and some brow: ≈ 35 mm for a ≈ 28 × 10 mm opening)."""
+        w = eye_box[2]
+        a, b = self.params.opening_half_width * w, self.params.opening_half_height * w
+        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        return np.column_stack([centre[0] + a * np.cos(t), centre[1] + b * np.sin(t)])
+
+    # --------------------------------------------------------------------------------- track
+    def track(self, ir: NDArray[np.uint8], depth_mm: NDArray[np.uint16]) -> EyeTrack:
+        """One frame → the designated eye's position (robot frame) or "lost" with a reason.
+        Never raises on a bad frame."""
+        problem = frame_problem(ir, depth_mm, self.camera.intrinsics.shape)
+        if problem is not None:
+            self.reset()
+            return _lost(problem)
+        p = self.params
+        face = self.find_face(ir)
+        held = False
+        if face is not None:
+            self._face, self._face_age = face, 0
+        elif self._face is not None and self._face_age < p.occlusion_hold_frames:
+            self._face_age += 1  # face partly hidden (scanner): look for the eye where it was
+            face, held = self._face, True
+        else:
+            self.reset()
+            return _lost("no face")
+        eye = self.find_eye(ir, face)
+        if eye is None:
+            return _lost("eye not found", face_px=face)
+        iris = iris_centre_px(ir, eye)
+        if iris is None or iris[2] < p.min_iris_contrast_dn:
+            return _lost("no iris in the eye box", face_px=face, eye_px=eye)
+        centre = (iris[0], iris[1])
+        if held:
+            # the eye is still there: the held face follows it, and stays trusted while it does
+            fx, fy, fw, fh = face
+            ex, ey = eye[0] + eye[2] / 2, eye[1] + eye[3] / 2
+            if self._eye_centre is not None:
+                dx, dy = round(ex - self._eye_centre[0]), round(ey - self._eye_centre[1])
+                self._face = (fx + dx, fy + dy, fw, fh)
+            self._face_age = 0
+        self._eye_centre = (eye[0] + eye[2] / 2, eye[1] + eye[3] / 2)
+        poly = self.landmarks(centre, eye)
+        pos, n = landmark_mean_mm(self.camera, depth_mm, poly, self.depth_unit_mm,
+                                  p.depth_outlier_mm, p.min_valid_fraction)
+        if pos is None:
+            return _lost("too few depth pixels on the eye", face_px=face, eye_px=eye,
+                         centre_px=centre, landmarks_px=poly, depth_pixels=n)
+        return EyeTrack("found", pos, "", face, eye, centre, poly, n)

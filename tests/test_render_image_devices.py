@@ -1,0 +1,98 @@
+"""The image-level twins publish estimates at their rates, with capture timestamps, and turn bad
+frames into "lost" without stopping."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+
+import numpy as np
+
+from octbot import config
+from octbot.clock import LoopClock, run_virtual
+from octbot.sim import image_config
+from octbot.sim.image_devices import ImageEyeCamera, ImagePupilCameras, blink_closure
+from octbot.sim.render_eye import RGBDFrame
+from octbot.sim.world import SimWorld
+from octbot.state import SharedState
+
+# the robot starts with the focal point on the left pupil (440 + 3 mm): the pupil is in view
+CFG = config.replace(config.load(), control={"recovery_mm": [350.0, -31.5, 400.0]})
+
+
+def _run(devices_of, seconds: float):
+    async def main():
+        world = SimWorld(CFG)
+        clock = LoopClock()
+        state = SharedState()
+        devs = devices_of(world, clock)
+        tasks = [asyncio.ensure_future(d.run(state)) for d in devs]
+        await clock.sleep_until(seconds)
+        alive = [not t.done() for t in tasks]
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return world, state, devs, alive
+
+    return run_virtual(main)
+
+
+def test_image_pupil_cameras_publish_the_pupil() -> None:
+    world, state, _, alive = _run(lambda w, c: [ImagePupilCameras(w, c, 4)], 0.06)
+    assert all(alive)
+    est = state.pupil.get()
+    assert est is not None and est.found
+    truth = world.head.pupil_mm("left", est.t_s) - world.focal_point_mm()
+    assert np.linalg.norm(est.position_mm - truth) < 0.2
+    # capture timestamps on the inline camera's 230 fps grid, delivered after the latency
+    k = est.t_s * CFG.sim.pupil_camera.inline_fps
+    assert abs(k - round(k)) < 1e-6
+    latency_s = CFG.sim.pupil_camera.inline_latency_ms * 1e-3
+    assert state.pupil.latest.t_received_s - est.t_s >= latency_s - 1e-9
+
+
+def test_image_eye_camera_publishes_its_eye() -> None:
+    """From the recovery pose (scanner withdrawn), then the scanner aligned on the eye: the
+    tracker keeps the eye while the scanner hides part of the face."""
+
+    def make(w, c):
+        cam = ImageEyeCamera(w, c, "left", 2)
+        w.robot.command(0.0, np.array([220.0, 0.0, 400.0]))  # reaches it after the 50 ms lag
+        return [cam]
+
+    world, state, _, alive = _run(make, 0.12)
+    assert all(alive)
+    est = state.eye_left.get()
+    assert est is not None and est.right_mm is None
+    assert np.linalg.norm(est.left_mm - world.head.apex_mm("left", est.t_s)) < 1.5
+
+
+def test_bad_frames_give_lost_and_the_devices_keep_running() -> None:
+    bad = [np.zeros((10, 10), np.uint8), np.zeros((0, 0), np.uint8)]
+
+    def spoil_pupil(which: str, img: np.ndarray) -> np.ndarray:
+        return bad[0] if which == "inline" else np.zeros_like(img)
+
+    def spoil_eye(frame: RGBDFrame) -> RGBDFrame:
+        return RGBDFrame(np.zeros_like(frame.ir), frame.depth_mm)  # all black
+
+    def make(w, c):
+        p = ImagePupilCameras(w, c, 4)
+        p.frame_hook = spoil_pupil
+        e = ImageEyeCamera(w, c, "left", 2)
+        e.frame_hook = spoil_eye
+        return [p, e]
+
+    _, state, devs, alive = _run(make, 0.12)
+    assert all(alive)
+    assert state.health["pupil_cameras"].samples > 10
+    assert not state.pupil.get().found
+    assert state.eye_left.get().left_mm is None
+    assert devs[1].last is not None and devs[1].last.reason == "black frame"
+
+
+def test_blink_schedule() -> None:
+    cfg = dataclasses.replace(image_config.default(), blink_interval_s=4.0, blink_duration_s=0.3)
+    assert blink_closure(0.15, cfg) == 1.0
+    assert blink_closure(1.0, cfg) == 0.0
+    assert blink_closure(0.15, image_config.default()) == 0.0
