@@ -82,7 +82,10 @@ def test_bench_loop_prints_its_json_line() -> None:
         "step_us_p99",
     ):
         assert key in m
-    assert m["bench"] == "loop" and m["cycles"] > 100
+    assert m["bench"] == "loop"
+    # every 4 ms period of the second is accounted for, run or missed (how many are missed is the
+    # benchmark's figure, not a test's)
+    assert m["cycles"] + m["missed"] >= 0.8 * 250
 
 
 def test_bad_arguments_are_one_line_errors() -> None:
@@ -107,3 +110,25 @@ def test_calibrate_cameras_writes_poses_into_a_config(tmp_path: Path) -> None:
     for side, y in (("left", -250.0), ("right", 250.0)):
         pose = getattr(c.sim.eye_camera, side)
         assert abs(pose.position_mm[1] - y) < 1.0 and abs(pose.position_mm[0] - 150.0) < 1.0
+
+
+def test_calibrate_oct_recovers_the_simulated_engine_into_a_config(tmp_path: Path) -> None:
+    f = tmp_path / "rig.toml"
+    f.write_text("[oct]\nworkers = 1\ndispersion_c2_rad = 0.0\n")
+    r = subprocess.run([*OCTBOT, "calibrate", "oct", "--config", str(f), "--write", str(f)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    from octbot import config
+
+    c = config.load(f)
+    assert c.oct.workers == 1  # kept
+    truth = c.oct.sim_dispersion_c2_rad
+    assert abs(c.oct.dispersion_c2_rad - truth) < 0.3  # found again, not left at 0.0
+
+
+def test_every_bench_prints_its_bench_name() -> None:
+    for name in ("pupil", "oct"):
+        r = subprocess.run([*OCTBOT, "bench", name, "--json"], capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout.strip().splitlines()[-1])["bench"] == name

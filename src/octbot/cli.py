@@ -12,6 +12,8 @@ import signal
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from octbot import config as config_mod
 from octbot.config import MODES, ConfigError
 
@@ -25,20 +27,34 @@ async def _serve(cfg: config_mod.Config, headless: bool, duration: float | None)
     from octbot.clock import PreciseClock
     from octbot.daemon import Daemon
 
+    # Worker threads (OCT, image tracking) hand the GIL back every 0.5 ms instead of every 5 ms,
+    # so the loop's thread waits at most that long for it.
+    sys.setswitchinterval(0.0005)
     clock = PreciseClock()
     daemon = Daemon(cfg, clock, out=sys.stdout)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, daemon.stopping.set)
-    where = "headless" if headless else "console not built yet (status lines only)"
+    console = None
+    if not headless:
+        from octbot.ui.console import Console
+
+        # read_only_remote: refuse control from other machines until the [ui] config decides
+        console = Console(daemon, cfg.daemon.host, cfg.daemon.port, read_only_remote=True)
+    where = "headless" if console is None else f"console on {console.url}"
     print(
         f"octbot serve: {cfg.source} rig, mode={cfg.control.mode}, "
         f"{'armed' if cfg.control.auto_arm else 'disarmed'}, {where}",
         flush=True,
     )
+    console_task = None if console is None else asyncio.create_task(console.run(), name="console")
     try:
         code = await daemon.run(duration)
     finally:
+        if console is not None and console_task is not None:
+            console_task.cancel()
+            await asyncio.gather(console_task, return_exceptions=True)
+            console.close()
         clock.close()
     print(
         f"octbot serve: stopped after {daemon.loop.stats.cycles} cycles, "
@@ -81,7 +97,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------- bench
-BENCHES = ("loop", "pupil", "eye")
+BENCHES = ("loop", "oct", "pupil", "eye")
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -91,6 +107,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             from octbot.bench import loop as bench_loop
 
             result = bench_loop.run(cfg, seconds=args.seconds)
+        case "oct":
+            from octbot.bench import oct as bench_oct
+
+            result = bench_oct.run(cfg=cfg.oct)
         case "pupil":
             from octbot.bench import pupil as bench_pupil
 
@@ -115,6 +135,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     cfg = _load(args)
     match args.what:
+        case "oct":
+            from octbot.oct.calibration import calibrate_oct
+
+            spectra = None
+            if args.mirror:
+                spectra = tuple(np.load(p) for p in args.mirror)
+            res = calibrate_oct(spectra, cfg=cfg.oct, seed=cfg.sim.seed)  # type: ignore[arg-type]
+            print(
+                f"k-linearization residual {res['klin_residual']:.2e}; sharpness "
+                f"{res['sharpness_uncompensated']:.3g} -> {res['sharpness']:.3g} ({res['source']})",
+                file=sys.stderr,
+            )
+            text = "[oct]\n" + "\n".join([
+                f"klin_coeffs = [{', '.join(f'{c:.6g}' for c in res['klin_coeffs'])}]",
+                f"dispersion_c2_rad = {res['dispersion_c2_rad']:.4f}",
+                f"dispersion_c3_rad = {res['dispersion_c3_rad']:.4f}",
+            ]) + "\n"
+            _write_section(args.write, text)
         case "cameras":
             from octbot.sim.calibration_sim import calibrate_sim_cameras
 
@@ -140,20 +178,37 @@ def _toml_vec(v: object) -> str:
 
 
 def _write_section(path: Path | None, text: str) -> None:
-    """Print the calibrated keys as TOML, or write them to a config file (its other keys kept;
-    tables of the same name replaced)."""
+    """Print the calibrated keys as TOML, or write them into a config file: the file's other keys
+    and comments are kept; a calibrated key already in its table is replaced in place."""
     if path is None:
         print(text)
         return
-    old = path.read_text() if path.exists() else ""
-    heads = {ln.strip() for ln in text.splitlines() if ln.startswith("[")}
-    kept, skip = [], False
-    for ln in old.splitlines():
+    new: dict[str, dict[str, str]] = {}
+    table = ""
+    for ln in text.splitlines():
         if ln.startswith("["):
-            skip = ln.strip() in heads
-        if not skip:
-            kept.append(ln)
-    merged = ("\n".join(kept).rstrip() + "\n\n" if kept else "") + text
+            table = ln.strip()
+            new[table] = {}
+        elif "=" in ln:
+            new[table][ln.split("=", 1)[0].strip()] = ln
+    lines = path.read_text().splitlines() if path.exists() else []
+    out: list[str] = []
+    table = ""
+    for ln in lines:
+        if ln.startswith("["):
+            table = ln.strip()
+            out.append(ln)
+            if table in new:
+                out.extend(new[table].values())
+            continue
+        key = ln.split("=", 1)[0].strip() if "=" in ln else None
+        if table in new and key in new[table]:
+            continue  # replaced above
+        out.append(ln)
+    for table, keys in new.items():
+        if table not in {ln.strip() for ln in lines if ln.startswith("[")}:
+            out += ["", table, *keys.values()]
+    merged = "\n".join(out).strip("\n") + "\n"
     config_mod.loads_check(merged, str(path))
     path.write_text(merged)
     print(f"wrote {path}", file=sys.stderr)
@@ -190,7 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     c = sub.add_parser("calibrate", help="calibrate the rig and write the result into a config")
-    c.add_argument("what", choices=["cameras"])
+    c.add_argument("what", choices=["cameras", "oct"])
+    c.add_argument("--mirror", type=Path, nargs=2, metavar="NPY",
+                   help="oct: two recorded mirror measurements (uint16 .npy, A-scans × samples) "
+                   "at different depths; simulated when absent")
     c.add_argument("--config", type=Path)
     c.add_argument("--write", type=Path, help="config file to write the result into")
     c.set_defaults(func=cmd_calibrate)

@@ -9,6 +9,7 @@ naming the key and the file.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -234,6 +235,169 @@ class SimConfig:
     image: ImageSimConfig
 
 
+# ------------------------------------------------------------------------------------------- oct
+# The OCT engine (issue 3); values with units and sources in [oct] of sim.toml.
+WindowName = Literal["hann", "hamming", "blackman", "none"]
+
+
+@dataclass(frozen=True)
+class EyeAnatomy:
+    """The simulated anterior eye (a model eye like the paper's Okulo GR-6, §IV-A). Lengths are
+    geometric, in the eye's own frame: `u` is the depth behind the corneal apex along its axis.
+    Sources: Gullstrand–Le Grand schematic eye and Atchison & Smith, "Optics of the Human Eye"
+    (2000), ch. 2–3, unless marked assumed."""
+
+    cornea_anterior_radius_mm: float  # Gullstrand–Le Grand: 7.8 mm
+    cornea_posterior_radius_mm: float  # Gullstrand–Le Grand: 6.5 mm
+    cornea_thickness_mm: float  # central corneal thickness ≈ 0.55 mm
+    limbus_radius_mm: float  # corneal diameter ≈ 11.8 mm; beyond it the sclera
+    iris_depth_mm: float  # iris plane behind the apex (the lens sits on it at the pupil)
+    iris_thickness_mm: float  # the scattering depth that OCT sees at 1060 nm (assumed)
+    pupil_radius_mm: float  # a 4 mm pupil (a model eye's fixed pupil, assumed)
+    lens_anterior_depth_mm: float  # anterior chamber depth 3.6 mm (Le Grand: 3.6 mm)
+    lens_anterior_radius_mm: float  # Le Grand: 10.2 mm
+    # group indices near 1060 nm (phase indices 1.376 / 1.336 / 1.386 plus ≈0.01–0.015 of group
+    # dispersion, after Drexler et al., "Eye length measurement...", Optics Letters 23 (1998))
+    cornea_group_index: float
+    aqueous_group_index: float
+    # Fresnel reflectances ((n1−n2)/(n1+n2))² from the phase indices above
+    cornea_anterior_reflectance: float  # air → cornea 1.376
+    cornea_posterior_reflectance: float  # cornea → aqueous 1.336
+    lens_anterior_reflectance: float  # aqueous → lens cortex 1.386
+    # diffuse (non-specular) backscatter of a surface seen at normal incidence; it falls as cos^p of
+    # the tilt. Tear film / epithelium and endothelium roughness (assumed, so that the whole cornea
+    # stays visible as in clinical anterior-segment OCT)
+    surface_diffuse_reflectance: float
+    surface_diffuse_power: float
+    iris_scatter_reflectance: float  # per speckle scatterer at the iris's front (assumed)
+    stroma_scatter_reflectance: float  # per scatterer in the corneal stroma (assumed)
+    sclera_reflectance: float  # per scatterer, the white sclera beyond the limbus (assumed)
+    speckle_grain_mm: float  # lateral correlation of the speckle ≈ half the 43 µm spot
+
+
+@dataclass(frozen=True)
+class OctConfig:
+    # ------------------------------------------------------------- source and digitizer (SPEC §1)
+    center_wavelength_nm: float  # Axsun swept source
+    bandwidth_nm: float  # FWHM of the (Gaussian) source spectrum
+    ascan_rate_hz: float  # sweep rate
+    samples_per_ascan: int  # digitizer samples per sweep, as delivered
+    adc_bits: int  # AlazarTech 12-bit samples, stored in uint16
+    depth_window_mm: float  # 1376 px × ≈5.4 µm, air-equivalent; fixes the sweep's k-span
+    depth_pixels: int  # half of 2752 (a real signal's positive depths)
+    # FFT length after k-linearization: the linear-k grid spans the same k range as the raw sweep,
+    # so the pixel size stays π/Δk; only the first `depth_pixels` bins are kept. 3072 = 2¹⁰·3 is
+    # 2.3× faster in pocketfft than 2752 = 2⁶·43 (measured on the 2-core CI machine).
+    fft_length: int
+    # ------------------------------------------------------------------------------ scan (SPEC §1)
+    ascans_per_bscan: int
+    bscans_per_volume: int
+    scan_width_mm: float  # fast axis (y), at the focal plane
+    scan_height_mm: float  # slow axis (z)
+    bscan_period_s: float  # incl. flyback: 640 A-scan periods at 100 kHz, 128 of flyback
+    cross_length_mm: float  # each arm of the live aiming cross
+    galvo_range_mm: float  # ± at the focal plane (SPEC §1: ±15 mm field of view)
+    galvo_v_per_mm: float  # assumed: the NI-9263's ±10 V spans the ±15 mm field
+    galvo_limit_v: float  # NI-9263 output range
+    # ------------------------------------------------------------------------- processing
+    # k-linearization: the normalized wavenumber κ ∈ [−1, 1] of raw sample n, as a polynomial in
+    # ν = 2n/(N−1) − 1 (ascending powers). From `octbot calibrate oct`; default = the simulator's:
+    # κ = ν + b2·(ν² − 1) + b3·(ν³ − ν) with b2 = 0.03, b3 = 0.01 (ends fixed at ±1; the local
+    # sample spacing varies by −7…+8 %, like an unclocked swept source's)
+    klin_coeffs: tuple[float, ...]
+    # dispersion compensation φ(κ) = c2·κ² + c3·κ³ (rad) on the linear-k grid; from calibration
+    dispersion_c2_rad: float
+    dispersion_c3_rad: float
+    window: WindowName
+    background_bscans: int  # rolling background over this many B-scans (assumed)
+    # display range of the uint8 B-scans: 20·log10|A-scan| in dB re one ADC count of fringe
+    # amplitude (the processed A-scan is normalized by the window sum, so a fringe of peak amplitude
+    # A counts shows as A/2). −25 dB sits at the simulated noise floor; 255 is 45 dB (assumed).
+    display_min_db: float
+    display_max_db: float
+    block_ascans: int  # A-scans processed per cache-sized chunk (measured: 32–64 best)
+    # ------------------------------------------------------------------------------- engine
+    workers: int  # processing threads (the CI machine has 2 cores)
+    queue_bscans: int  # raw B-scans waiting for a worker; beyond this they are dropped
+    live_max_rate_hz: float  # live B-scans acquired per second at most (sim: CPU budget)
+    # ------------------------------------------------------------------- simulator's physics
+    # true k-sampling and dispersion mismatch of the simulated engine (what calibration recovers)
+    sim_klin_coeffs: tuple[float, ...]
+    sim_dispersion_c2_rad: float
+    sim_dispersion_c3_rad: float
+    sim_counts_unit_reflectance: float  # fringe amplitude (counts) of a perfect mirror
+    sim_offset_counts: float  # balanced receiver output at zero light: mid-scale
+    sim_reference_counts: float  # residual reference-arm spectrum after balancing
+    sim_detector_noise_counts: float  # receiver + ADC noise, rms (assumed)
+    sim_shot_noise_counts: float  # shot noise at the spectrum's peak, rms (assumed)
+    # depth of −6 dB sensitivity roll-off (assumed: a long-coherence swept source, so the whole
+    # anterior chamber is visible as in the paper's Fig. 6b)
+    sim_rolloff_6db_mm: float
+    sim_fixed_pattern_depth_mm: float  # a stray reflection inside the interferometer
+    sim_fixed_pattern_counts: float  # ... its fringe amplitude (removed by background sub.)
+    sim_lateral_resolution_um: float  # SPEC §1; sets the beam's Rayleigh range
+    sim_mirror_reflectance: float  # calibration mirror behind an ND filter (assumed)
+    eye: EyeAnatomy
+
+    def __post_init__(self) -> None:
+        if self.depth_pixels > self.fft_length // 2:
+            raise ValueError(
+                f"depth_pixels {self.depth_pixels} exceeds half the FFT length {self.fft_length}"
+            )
+        if self.samples_per_ascan < 16 or self.ascans_per_bscan < 1:
+            raise ValueError("samples_per_ascan and ascans_per_bscan must be positive")
+        if self.flyback_ascans < 0:
+            raise ValueError(
+                f"bscan_period_s {self.bscan_period_s} is shorter than {self.ascans_per_bscan} "
+                f"A-scans at {self.ascan_rate_hz} Hz"
+            )
+        if not self.display_max_db > self.display_min_db:
+            raise ValueError("display_max_db must be above display_min_db")
+
+    # ---------------------------------------------------------------------------- derived
+    @property
+    def ascan_period_s(self) -> float:
+        return 1.0 / self.ascan_rate_hz
+
+    @property
+    def flyback_ascans(self) -> int:
+        """A-scan periods of each B-scan spent on flyback (SPEC §1: 6.4 ms − 512 × 10 µs = 128)."""
+        return round(self.bscan_period_s * self.ascan_rate_hz) - self.ascans_per_bscan
+
+    @property
+    def nominal_pixel_mm(self) -> float:
+        """SPEC §1 pixel: the depth window over the depth pixels (≈5.38 µm)."""
+        return self.depth_window_mm / self.depth_pixels
+
+    @property
+    def center_k_per_mm(self) -> float:
+        return 2 * math.pi / (self.center_wavelength_nm * 1e-6)
+
+    @property
+    def sweep_k_span_per_mm(self) -> float:
+        """Wavenumber range of one sweep (raw sample 0 to N−1): chosen so that an N-point FFT of
+        a linear-k sweep gives exactly `nominal_pixel_mm` per bin: Δz = π(N−1)/(N·Δk)."""
+        n = self.samples_per_ascan
+        return math.pi * (n - 1) / (n * self.nominal_pixel_mm)
+
+    @property
+    def source_fwhm_k_per_mm(self) -> float:
+        """The source's FWHM in wavenumber: Δk = 2π·Δλ/λ0²."""
+        lam = self.center_wavelength_nm * 1e-6
+        return 2 * math.pi * self.bandwidth_nm * 1e-6 / lam**2
+
+    @property
+    def rayleigh_range_mm(self) -> float:
+        """Of the focused beam, from the lateral resolution taken as the intensity FWHM of the spot:
+        w0 = FWHM/√(2 ln 2), z_R = π·w0²/λ."""
+        w0_mm = self.sim_lateral_resolution_um * 1e-3 / math.sqrt(2 * math.log(2))
+        return math.pi * w0_mm**2 / (self.center_wavelength_nm * 1e-6)
+
+    @property
+    def adc_max(self) -> int:
+        return (1 << self.adc_bits) - 1
+
+
 # -------------------------------------------------------------------------------- scan / scoring
 @dataclass(frozen=True)
 class ScanConfig:
@@ -258,11 +422,16 @@ class ExperimentsConfig:
     alignment_axis: Literal["y", "z"]
     alignment_timeout_s: float = _f(gt=0)
     physiologic_volumes: int = _f(ge=1)
+    oct_volumes: bool
+    oct_ascans: int = _f(ge=8, le=4096)
+    oct_bscan_stride: int = _f(ge=1, le=512)
 
 
 @dataclass(frozen=True)
 class DaemonConfig:
     status_period_s: float = _f(gt=0)
+    oct: bool
+    oct_live: bool
     host: str
     port: int = _f(ge=1, le=65535)
 
@@ -275,6 +444,7 @@ class Config:
     scan: ScanConfig
     experiments: ExperimentsConfig
     daemon: DaemonConfig
+    oct: OctConfig
     source: str = field(default="<built-in>", compare=False)
 
     @property
@@ -395,7 +565,10 @@ def _build(cls: type, data: dict[str, Any], prefix: str, source: str) -> Any:
         if f.name not in data:
             raise ConfigError(f"{source}: missing key '{dotted}'")
         kwargs[f.name] = _convert(hints[f.name], data[f.name], f.metadata, dotted, source)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a dataclass's own cross-field check
+        raise ConfigError(f"{source}: '{prefix.rstrip('.') or 'config'}': {exc}") from None
 
 
 def _check_consistency(cfg: Config, source: str) -> None:

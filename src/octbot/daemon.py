@@ -15,7 +15,7 @@ import logging
 import math
 import sys
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
@@ -30,6 +30,9 @@ from octbot.sim.devices import SimEyeCamera, SimGalvo, SimPupilCameras, SimRefAr
 from octbot.sim.world import SimWorld
 from octbot.state import SharedState
 
+if TYPE_CHECKING:
+    from octbot.oct.service import OctService
+
 log = logging.getLogger("octbot.daemon")
 
 
@@ -40,13 +43,16 @@ class Rig:
     stage: ReferenceArm
     sensors: list[Device]
     world: SimWorld | None = None  # the simulated world, when the rig is simulated
+    oct: OctService | None = None  # the OCT engine (real time only)
+    helpers: list[Device] = field(default_factory=list)  # e.g. the digitizer's geometry feed
 
     @property
     def devices(self) -> list[Device]:
-        return [self.robot, self.galvo, self.stage, *self.sensors]
+        extra: list[Device] = [] if self.oct is None else [self.oct]  # type: ignore[list-item]
+        return [self.robot, self.galvo, self.stage, *self.sensors, *self.helpers, *extra]
 
 
-def build_rig(cfg: Config, clock: Clock) -> Rig:
+def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
     """The one place where backends are chosen from the config. Today the rig is the built-in
     simulated one; real drivers (EGM, DAQmx, Zaber, RealSense, GenICam) join this `match`."""
     world = SimWorld(cfg)
@@ -66,9 +72,20 @@ def build_rig(cfg: Config, clock: Clock) -> Rig:
                 ImageEyeCamera(world, clock, "right", rng_index=3),
                 ImagePupilCameras(world, clock, rng_index=4),
             ]
-    return Rig(
+    rig = Rig(
         SimRobot(world, clock), SimGalvo(world, clock), SimRefArm(world, clock), sensors, world
     )
+    if cfg.daemon.oct and not clock.virtual:
+        # The engine's threads pace themselves on the real clock; in virtual time (experiments,
+        # tests) the experiments synthesise their volumes from the recorded run instead.
+        from octbot.oct.service import OctService
+        from octbot.sim.digitizer import GeometryFeed, GeometryRecorder, RigOptics, SimDigitizer
+
+        recorder = GeometryRecorder()
+        digitizer = SimDigitizer(cfg.oct, recorder, RigOptics.from_config(cfg), seed=cfg.sim.seed)
+        rig.helpers.append(GeometryFeed(world, clock, recorder))  # type: ignore[arg-type]
+        rig.oct = OctService(cfg.oct, digitizer, state, live=cfg.daemon.oct_live)
+    return rig
 
 
 @dataclass
@@ -79,7 +96,7 @@ class Daemon:
     state: SharedState = field(default_factory=SharedState)
 
     def __post_init__(self) -> None:
-        self.rig = build_rig(self.cfg, self.clock)
+        self.rig = build_rig(self.cfg, self.clock, self.state)
         self.ops = OperatorInputs(armed=self.cfg.control.auto_arm, mode=self.cfg.control.mode)
         self.supervisor = SafetySupervisor(self.cfg)
         self.controller = Controller(self.cfg, self.supervisor)
@@ -96,13 +113,15 @@ class Daemon:
         self._tasks: list[asyncio.Task[None]] = []
         self.stopping = asyncio.Event()
         self.t_start_s = 0.0
+        self._last_status = (0.0, 0)
 
     # ------------------------------------------------------------------------------ commands
     def command(self, name: str, value: str | None = None) -> None:
         """The one validated path for operator commands (command line, console).
 
         arm · withdraw · stop (emergency: withdraw and disarm, latched) · reset (the latch) ·
-        mode MODE · and, on the simulated rig only, motion PROFILE (stationary | step | physiologic
+        mode MODE · acquire (one OCT volume) · live on|off (live B-scans) · and, on the simulated
+        rig only, motion PROFILE (stationary | step | physiologic
         | pursuit:V with V in mm/s) · leave (the patient walks away) · return."""
         match name:
             case "arm":
@@ -117,10 +136,25 @@ class Daemon:
                 if value not in MODES:
                     raise ValueError(f"mode must be one of {', '.join(MODES)}, got {value!r}")
                 self.ops.mode = value
+            case "acquire" | "live":
+                self._oct_command(name, value)
             case "motion" | "leave" | "return":
                 self._sim_command(name, value)
             case _:
                 raise ValueError(f"unknown command {name!r}")
+
+    def _oct_command(self, name: str, value: str | None) -> None:
+        oct_ = self.rig.oct
+        if oct_ is None:
+            raise ValueError(
+                f"'{name}': the OCT engine is not running (daemon.oct is off, or virtual time)"
+            )
+        if name == "acquire":
+            oct_.acquire_volume()
+        elif value in ("on", "off"):
+            oct_.live(value == "on")
+        else:
+            raise ValueError(f"live must be 'on' or 'off', got {value!r}")
 
     def _sim_command(self, name: str, value: str | None) -> None:
         world = self.rig.world
@@ -243,11 +277,19 @@ class Daemon:
         else:
             lat, ax = f"{math.hypot(err[1], err[2]):.3f}", f"{abs(err[0]):.3f}"
         fault = f"  fault: {s.fault}" if s.fault else ""
+        oct_ = ""
+        if self.rig.oct is not None:
+            n = self.state.bscan.seq
+            dt = max(self.clock.now() - self._last_status[0], 1e-9)
+            rate = (n - self._last_status[1]) / dt
+            self._last_status = (self.clock.now(), n)
+            st = self.rig.oct.stats()
+            oct_ = f"  oct={rate:4.1f} B-scans/s dropped={int(st.get('dropped', 0))}"
         return (
             f"t={s.t_s - self.t_start_s:7.2f} s  {s.state:<10}  mode={s.mode:<12}  "
             f"{'armed' if s.armed else 'disarmed':<8}  {'aligned' if s.aligned else '':<7}  "
             f"err lat={lat} mm ax={ax} mm  overruns={stats.missed}  "
-            f"interventions={s.interventions}{fault}"
+            f"interventions={s.interventions}{oct_}{fault}"
         )
 
     async def _status(self) -> None:

@@ -33,6 +33,7 @@ class Trace:
     galvo_mm: list[np.ndarray] = field(default_factory=list)
     stage_mm: list[float] = field(default_factory=list)
     pupil_mm: list[np.ndarray] = field(default_factory=list)  # true pupil centre of the target eye
+    apex_mm: list[np.ndarray] = field(default_factory=list)  # true corneal apex of the target eye
     standoff_mm: list[float] = field(default_factory=list)
     state: list[int] = field(default_factory=list)
 
@@ -93,6 +94,7 @@ class Session:
             tr.galvo_mm.append(w.galvo.offset_mm)
             tr.stage_mm.append(w.stage.position_mm)
             tr.pupil_mm.append(w.head.pupil_mm(eye, t))
+            tr.apex_mm.append(w.head.apex_mm(eye, t))
             tr.standoff_mm.append(w.standoff_mm(t))
             s = self.status
             tr.state.append(STATES.index(s.state) if s is not None else 0)

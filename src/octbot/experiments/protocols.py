@@ -14,6 +14,7 @@ import numpy as np
 from octbot import config as config_mod
 from octbot.config import Config
 from octbot.experiments import metrics as m
+from octbot.experiments import oct_volumes
 from octbot.experiments.harness import Session, progress_bar, volume_duration_s
 from octbot.sim import motion
 
@@ -29,6 +30,26 @@ def _with(cfg: Config, mode: str, **sections: dict[str, Any]) -> Config:
 
 def _head_at(cfg: Config, offset_mm: np.ndarray) -> dict[str, Any]:
     return {"head": {"position_mm": list(np.array(cfg.sim.head.position_mm) + offset_mm)}}
+
+
+def _volume(s: Session, t0: float, cfg: Config, seed: int, octs: list[Any]) -> dict[str, Any]:
+    """Score the volume acquired from `t0`: ground truth (SPEC §4) and, where configured, the
+    processed OCT volume's own image metrics under "oct"."""
+    vol_s = volume_duration_s(cfg)
+    w = s.window(t0, t0 + vol_s)
+    v = m.score_volume(w, t0, cfg)
+    if cfg.experiments.oct_volumes:
+        synth = oct_volumes.synthesize(cfg, w, t0, seed)
+        v["oct"] = synth["metrics"]
+        octs.append(synth)
+    else:
+        octs.append(None)
+    return v
+
+
+def _best_oct(vols: list[dict[str, Any]], octs: list[Any]) -> Any:
+    best = m.best_volume(vols)
+    return None if best is None else octs[vols.index(best)]
 
 
 async def _wait_aligned(s: Session) -> float | None:
@@ -87,7 +108,8 @@ async def _pursuit_run(
         await s.sleep(max(duration_s, n_vol * vol_s) + 0.01)
         a = s.trace.arrays()
         starts = [t_on + k * vol_s for k in range(n_vol)]
-        vols = [m.score_volume(s.window(t0, t0 + vol_s), t0, c) for t0 in starts]
+        octs: list[Any] = []
+        vols = [_volume(s, t0, c, c.sim.seed + k, octs) for k, t0 in enumerate(starts)]
     bar.close()
     run: dict[str, Any] = {
         "aligned_at_s": None if t_al is None else m._r(t_al - t_start),
@@ -96,6 +118,7 @@ async def _pursuit_run(
     run["volumes"] = vols
     run["best_volume"] = m.best_volume(vols)
     run["safety"] = m.safety(a, c)
+    run["_best_oct"] = _best_oct(vols, octs)
     return run, a, starts
 
 
@@ -119,10 +142,13 @@ async def pursuit(
             )
             runs.append({"velocity_mm_s": v, **run})
             plots.append((f"{v:g} mm/s", a, starts))
+    best = []
     for r in runs:
         worst.append(r.pop("safety"))
+        v = r["velocity_mm_s"]
+        best.append((f"best_{'profile' if v is None else f'{v:g}mm_s'}", r.pop("_best_oct")))
     result = {"experiment": "pursuit", "mode": mode, "runs": runs, "safety": _worst(worst)}
-    return result, {"runs": plots}
+    return result, {"runs": plots, "oct": best}
 
 
 def _worst(blocks: list[dict[str, Any]]) -> dict[str, Any]:
@@ -139,6 +165,8 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
     e = cfg.experiments
     axis = AXES[e.alignment_axis]
     positions, traces, blocks = [], [], []
+    octs: list[Any] = []
+    names: list[str] = []
     for i, off in enumerate(e.alignment_offsets_mm):
         name = "ABC"[i] if i < 3 else f"P{i}"
         d = np.zeros(3)
@@ -153,7 +181,7 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
             t_done = None
             if t_al is not None:
                 await s.sleep(vol_s)  # acquire one volume
-                vol = m.score_volume(s.window(t_al, t_al + vol_s), t_al, c)
+                vol = _volume(s, t_al, c, c.sim.seed, octs)
                 s.daemon.command("withdraw")
                 t_back = await s.wait_for(s.at_recovery, e.alignment_timeout_s)
                 t_done = t_back
@@ -169,6 +197,8 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
             }
         )
         traces.append((name, a, t_al))
+        if vol is not None:
+            names.append(f"position_{name}")
         blocks.append(m.safety(a, c))
     result = {
         "experiment": "alignment",
@@ -176,7 +206,7 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
         "positions": positions,
         "safety": _worst(blocks),
     }
-    return result, {"runs": traces}
+    return result, {"runs": traces, "oct": list(zip(names, octs, strict=True))}
 
 
 # ----------------------------------------------------------------------------------- physiologic
@@ -194,7 +224,8 @@ async def physiologic(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str,
         t0 = s.now
         await s.sleep(n * vol_s + 0.01)
         starts = [t0 + k * vol_s for k in range(n)]
-        vols = [m.score_volume(s.window(t, t + vol_s), t, c) for t in starts]
+        octs: list[Any] = []
+        vols = [_volume(s, t, c, c.sim.seed + k, octs) for k, t in enumerate(starts)]
         a = s.trace.arrays()
     bar.close()
     result = {
@@ -205,4 +236,4 @@ async def physiologic(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str,
         "best_volume": m.best_volume(vols),
         "safety": m.safety(a, c),
     }
-    return result, {"runs": [("physiologic", a, starts)]}
+    return result, {"runs": [("physiologic", a, starts)], "oct": [("best", _best_oct(vols, octs))]}

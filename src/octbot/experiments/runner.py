@@ -8,7 +8,7 @@ from typing import Any
 
 from octbot.clock import run_virtual
 from octbot.config import MODES, Config
-from octbot.experiments import plots, protocols
+from octbot.experiments import oct_volumes, plots, protocols
 from octbot.experiments.harness import volume_duration_s
 
 NAMES = ("tracking", "step", "pursuit", "alignment", "physiologic")
@@ -44,6 +44,13 @@ def run(
         plots.runs_plot(
             out_dir / f"{name}.png", data["runs"], f"{name}, mode {mode}", volume_duration_s(cfg)
         )
+        images = []
+        for stem, synth in data.get("oct", []):
+            if synth is not None:
+                images += oct_volumes.save_pngs(cfg, synth, out_dir, stem)
+        if images:
+            result["images"] = images
+            (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 

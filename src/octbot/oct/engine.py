@@ -1,0 +1,409 @@
+"""The OCT engine: raw B-scans in, processed B-scans, volumes and MIPs out, in worker threads.
+
+- Processing runs in `cfg.workers` threads, each with its own `Processor` (scratch buffers) and one
+  shared rolling background; numba kernels and pocketfft release the GIL, so the threads run in
+  parallel and the asyncio loop (the 4 ms control loop) is never blocked by them.
+- Input is either pushed (`submit(raw)`: never blocks) or pulled from a `RawSource` (a digitizer)
+  by the engine's acquisition thread, following the current command: continuous live B-scans
+  (`live(pattern)`, the aiming cross by default) or one volume (`acquire_volume(pattern)`, then back
+  to live).
+- When the CPU cannot keep up, B-scans are DROPPED, never queued without bound: at most
+  `cfg.queue_bscans` wait; a newer live B-scan replaces the oldest waiting live one; a volume B-scan
+  that finds the queue full of volume B-scans is dropped and its volume marked incomplete. Counters
+  in `stats()`.
+- Results are published through `Latest` holders (thread-safe: the daemon polls them or waits with
+  `wait_newer`) and optional callbacks. Callbacks run on a worker thread: keep them short; to reach
+  asyncio use `loop.call_soon_threadsafe`. The engine knows nothing of SharedState.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Generic, Protocol, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from octbot.oct import scan as scan_patterns
+from octbot.oct.config import OctConfig
+from octbot.oct.processing import Processor, RollingBackground
+from octbot.oct.scan import RawBscan, ScanPattern
+from octbot.oct.volume import Volume, VolumeAssembler
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class Latest(Generic[T]):
+    """The latest value of a stream, with a sequence number; thread-safe."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._value: T | None = None
+        self.seq = 0
+
+    def put(self, value: T) -> int:
+        with self._cond:
+            self._value = value
+            self.seq += 1
+            self._cond.notify_all()
+            return self.seq
+
+    def get(self) -> T | None:
+        with self._cond:
+            return self._value
+
+    def get_with_seq(self) -> tuple[int, T | None]:
+        with self._cond:
+            return self.seq, self._value
+
+    def wait_newer(self, seq: int, timeout_s: float | None = None) -> tuple[int, T] | None:
+        """Block (in a thread, never on the event loop) until a value newer than `seq` arrives."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self.seq > seq, timeout_s):
+                return None
+            assert self._value is not None
+            return self.seq, self._value
+
+
+@dataclass(frozen=True)
+class BScan:
+    """A processed B-scan: `image[a, d]` uint8 (A-scan, depth pixel from the zero delay)."""
+
+    seq: int
+    t_s: float  # first A-scan
+    pattern: str
+    index: int
+    offset_mm: tuple[float, float]
+    image: NDArray[np.uint8]
+    pixel_mm: float
+    volume_id: int | None
+    latency_s: float  # submit → published (wall clock)
+
+
+class RawSource(Protocol):
+    """A digitizer: the raw B-scan `index` of `pattern` whose first A-scan is at `t_s` (for real
+    hardware: the next DMA buffer, acquired while the scan waveform ran)."""
+
+    def read(self, pattern: ScanPattern, index: int, t_s: float, *,
+             volume_id: int | None = None) -> RawBscan: ...
+
+
+@dataclass
+class _Job:
+    raw: RawBscan
+    t_submit: float
+
+
+class OctEngine:
+    def __init__(
+        self,
+        cfg: OctConfig,
+        source: RawSource | None = None,
+        *,
+        now: Callable[[], float] = time.monotonic,
+        pace: bool = True,
+        on_bscan: Callable[[BScan], None] | None = None,
+        on_volume: Callable[[Volume], None] | None = None,
+        live_pattern: ScanPattern | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.source = source
+        self.now = now
+        self.pace = pace
+        self.on_bscan = on_bscan
+        self.on_volume = on_volume
+        self.background = RollingBackground(cfg.samples_per_ascan, cfg.background_bscans)
+        self.pixel_mm = Processor(cfg, self.background).pixel_mm
+        self.latest_bscan: Latest[BScan] = Latest()
+        self.latest_volume: Latest[Volume] = Latest()
+        self.latest_mip: Latest[NDArray[np.uint8]] = Latest()
+        self._live_pattern = live_pattern or scan_patterns.cross(cfg)
+        self._live_on = False
+        self._queue: deque[_Job] = deque()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._volumes: dict[int, VolumeAssembler] = {}
+        self._futures: dict[int, Future[Volume]] = {}
+        self._volume_requests: deque[tuple[int, ScanPattern]] = deque()
+        self._next_volume_id = 1
+        self._seq = 0
+        self._counts = {"submitted": 0, "processed": 0, "dropped": 0, "dropped_volume": 0,
+                        "skipped": 0, "volumes": 0, "errors": 0}
+        self._busy_s = 0.0
+        self.last_error: str | None = None
+
+    # --------------------------------------------------------------------------- lifecycle
+    def start(self) -> OctEngine:
+        if self._threads:
+            return self
+        self._stop.clear()
+        for i in range(max(1, self.cfg.workers)):
+            t = threading.Thread(target=self._worker, name=f"oct-worker-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        if self.source is not None:
+            t = threading.Thread(target=self._acquire, name="oct-acquire", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        for t in self._threads:
+            t.join(timeout_s)
+        self._threads.clear()
+        for fut in self._futures.values():
+            fut.cancel()
+        self._futures.clear()
+
+    def __enter__(self) -> OctEngine:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ----------------------------------------------------------------------------- commands
+    def live(self, pattern: ScanPattern | None = None) -> None:
+        """Continuous live B-scans along `pattern` (default: the aiming cross)."""
+        with self._cond:
+            if pattern is not None:
+                self._live_pattern = pattern
+            self._live_on = True
+            self._cond.notify_all()
+
+    def pause(self) -> None:
+        """Stop live acquisition (a requested volume still completes)."""
+        with self._cond:
+            self._live_on = False
+
+    def acquire_volume(self, pattern: ScanPattern | None = None) -> Future[Volume]:
+        """Acquire one volume along `pattern` (default: the config's raster) after the current
+        B-scan; returns at once. Await it with `asyncio.wrap_future(fut)`."""
+        if self.source is None:
+            raise RuntimeError("acquire_volume needs a RawSource; push B-scans with submit()")
+        pattern = pattern or scan_patterns.raster(self.cfg)
+        with self._cond:
+            vid = self._new_volume(pattern.bscans, pattern.ascans, pattern.extent_mm)
+            self._volume_requests.append((vid, pattern))
+            self._cond.notify_all()
+            return self._futures[vid]
+
+    def _new_volume(self, bscans: int, ascans: int, extent: tuple[float, float]) -> int:
+        vid = self._next_volume_id
+        self._next_volume_id += 1
+        self._volumes[vid] = VolumeAssembler(vid, bscans, ascans, self.cfg.depth_pixels,
+                                             self.pixel_mm, extent)
+        self._futures[vid] = Future()
+        return vid
+
+    def submit(self, raw: RawBscan) -> bool:
+        """Queue a raw B-scan for processing; never blocks. False if it was dropped (a live one may
+        instead displace the oldest waiting live B-scan, which is then counted as dropped)."""
+        if raw.data.dtype != np.uint16 or raw.data.ndim != 2 or (
+            raw.data.shape[1] != self.cfg.samples_per_ascan
+        ):
+            raise ValueError(
+                f"raw B-scan must be uint16 (A-scans, {self.cfg.samples_per_ascan}), "
+                f"got {raw.data.dtype} {raw.data.shape}"
+            )
+        dropped: _Job | None = None
+        accepted = True
+        with self._cond:
+            self._counts["submitted"] += 1
+            vid = raw.volume_id
+            if vid is not None and vid not in self._volumes:
+                if raw.volume_bscans < 1:
+                    raise ValueError("a volume B-scan needs volume_bscans")
+                self._next_volume_id = max(self._next_volume_id, vid) + 1
+                self._volumes[vid] = VolumeAssembler(
+                    vid, raw.volume_bscans, raw.data.shape[0], self.cfg.depth_pixels,
+                    self.pixel_mm, (0.0, 0.0))
+                self._futures[vid] = Future()
+            if len(self._queue) >= max(1, self.cfg.queue_bscans):
+                live_waiting = next((j for j in self._queue if j.raw.volume_id is None), None)
+                if live_waiting is not None:
+                    self._queue.remove(live_waiting)
+                    dropped = live_waiting
+                else:
+                    dropped = _Job(raw, 0.0)
+                    accepted = False
+            if accepted:
+                self._queue.append(_Job(raw, time.perf_counter()))
+                self._cond.notify_all()  # a worker (not only the unpaced acquirer) must wake
+        if dropped is not None:
+            self._count_drop(dropped.raw)
+        return accepted
+
+    def _count_drop(self, raw: RawBscan) -> None:
+        with self._cond:
+            self._counts["dropped"] += 1
+            if raw.volume_id is not None:
+                self._counts["dropped_volume"] += 1
+        if raw.volume_id is not None:
+            asm = self._volumes.get(raw.volume_id)
+            if asm is not None and asm.drop(raw.index):
+                self._finish_volume(raw.volume_id)
+
+    def stats(self) -> dict[str, float]:
+        with self._cond:
+            out: dict[str, float] = dict(self._counts)
+            out["queued"] = len(self._queue)
+            out["busy_s"] = self._busy_s
+        return out
+
+    # ------------------------------------------------------------------------------ workers
+    def _worker(self) -> None:
+        proc = Processor(self.cfg, self.background)
+        while True:
+            with self._cond:
+                while not self._queue and not self._stop.is_set():
+                    self._cond.wait(0.1)
+                if self._stop.is_set():
+                    return
+                job = self._queue.popleft()
+                self._cond.notify_all()  # room for an unpaced acquirer
+            t0 = time.perf_counter()
+            try:
+                self._process(proc, job)
+            except Exception as exc:  # a bad buffer must not kill the engine
+                log.exception("OCT processing failed")
+                with self._cond:
+                    self._counts["errors"] += 1
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+            with self._cond:
+                self._busy_s += time.perf_counter() - t0
+
+    def _process(self, proc: Processor, job: _Job) -> None:
+        raw = job.raw
+        asm = self._volumes.get(raw.volume_id) if raw.volume_id is not None else None
+        out = asm.slot(raw.index) if asm is not None else None
+        image = proc.bscan(raw.data, out)
+        with self._cond:
+            self._seq += 1
+            seq = self._seq
+            self._counts["processed"] += 1
+        b = BScan(seq, raw.t_s, raw.pattern, raw.index, raw.offset_mm, image, proc.pixel_mm,
+                  raw.volume_id, time.perf_counter() - job.t_submit)
+        self.latest_bscan.put(b)
+        if self.on_bscan is not None:
+            self.on_bscan(b)
+        if asm is not None and asm.add(raw.index, raw.t_s, raw.offset_mm):
+            self._finish_volume(asm.volume_id)
+
+    def _finish_volume(self, vid: int) -> None:
+        with self._cond:
+            asm = self._volumes.pop(vid, None)
+            fut = self._futures.pop(vid, None)
+            if asm is None:
+                return
+            self._counts["volumes"] += 1
+        vol = asm.result()
+        self.latest_volume.put(vol)
+        self.latest_mip.put(vol.mip)
+        if self.on_volume is not None:
+            self.on_volume(vol)
+        if fut is not None and not fut.cancelled():
+            fut.set_result(vol)
+
+    # -------------------------------------------------------------------------- acquisition
+    def _wait_until(self, t_s: float) -> bool:
+        """Sleep (interruptibly) until `now() >= t_s`; False if stopping."""
+        while not self._stop.is_set():
+            dt = t_s - self.now()
+            if dt <= 0:
+                return True
+            self._stop.wait(min(dt, 0.05))
+        return False
+
+    def _acquire(self) -> None:
+        assert self.source is not None
+        period = self.cfg.bscan_period_s
+        k_live = 0
+        next_live = self.now()
+        while not self._stop.is_set():
+            with self._cond:
+                while (not self._volume_requests and not self._live_on
+                       and not self._stop.is_set()):
+                    self._cond.wait(0.1)
+                if self._stop.is_set():
+                    return
+                request = self._volume_requests.popleft() if self._volume_requests else None
+                pattern = self._live_pattern
+            try:
+                if request is not None:
+                    self._acquire_volume(*request)
+                    next_live = self.now()
+                    continue
+                t = max(next_live, self.now())
+                if self.pace and not self._wait_until(t + pattern.bscan_period_s):
+                    return
+                raw = self.source.read(pattern, pattern.index_of(k_live), t)
+                k_live += 1
+                self.submit(raw)
+                # the live rate limit (sim: the CPU budget); slots in between are skipped
+                min_gap = 1.0 / self.cfg.live_max_rate_hz
+                next_live = t + max(period, min_gap)
+                late = self.now() - (t + pattern.bscan_period_s)
+                if late > min_gap:
+                    with self._cond:
+                        self._counts["skipped"] += int(late // period)
+            except Exception as exc:
+                log.exception("OCT acquisition failed")
+                with self._cond:
+                    self._counts["errors"] += 1
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                self._stop.wait(0.1)
+
+    def _acquire_volume(self, vid: int, pattern: ScanPattern) -> None:
+        assert self.source is not None
+        t0 = self.now()
+        for b in range(pattern.bscans):
+            if self._stop.is_set():
+                return
+            t = t0 + b * pattern.bscan_period_s
+            if self.pace and not self._wait_until(t + pattern.bscan_period_s):
+                return
+            if not self.pace:
+                self._wait_for_room()
+            raw = self.source.read(pattern, b, t, volume_id=vid)
+            if raw.volume_id != vid:  # a source that ignores volume ids
+                raw = RawBscan(raw.data, raw.t_s, raw.pattern, raw.index, raw.offset_mm, vid,
+                               pattern.bscans, raw.meta)
+            self.submit(raw)
+
+    def _wait_for_room(self) -> None:
+        """Unpaced acquisition (a recorded or simulated source with no real-time deadline) waits
+        for the workers instead of outrunning them into drops."""
+        with self._cond:
+            while len(self._queue) >= max(1, self.cfg.queue_bscans) and not self._stop.is_set():
+                self._cond.wait(0.05)
+
+    def drain(self, timeout_s: float = 10.0) -> bool:
+        """Wait (in the caller's thread: tests, scripts) until the queue is empty and the workers
+        idle. Not for the event loop."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._cond:
+                idle = not self._queue
+            if idle:
+                time.sleep(0.01)
+                with self._cond:
+                    if not self._queue:
+                        s = self._counts
+                        if s["processed"] + s["dropped"] + s["errors"] >= s["submitted"]:
+                            return True
+            time.sleep(0.005)
+        return False
+
+
+__all__ = ["BScan", "Latest", "OctEngine", "RawBscan", "RawSource", "Volume"]

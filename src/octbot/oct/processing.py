@@ -1,0 +1,492 @@
+"""Raw spectra → B-scans: background subtraction, k-linearization, dispersion compensation, window,
+FFT, log magnitude, uint8.
+
+The signal model that this undoes (Izatt & Choma, "Theory of Optical Coherence Tomography", in
+Drexler & Fujimoto (eds.), Optical Coherence Tomography, 2008, eq. 2.8): the detected spectrum of a
+sample with reflectors of reflectivity R_n at optical depths z_n is
+
+    I(k) = S(k)·[R_R + Σ R_n]  +  2·S(k)·Σ √(R_R·R_n)·cos(2k·z_n + φ(k))  +  (autocorrelation)
+
+and its Fourier transform over a *linear* k grid is a set of peaks at z_n. The digitizer samples
+uniformly in time, not in k, so each raw sample n has a wavenumber κ(n) (normalized to [−1, 1] over
+the sweep, from calibration); φ(k) is the sample/reference dispersion mismatch,
+φ(κ) = c2·κ² + c3·κ³.
+
+Pipeline per block of A-scans (all in float32/complex64, fused where it pays):
+
+1. background: the rolling average of the last `background_bscans` B-scans' median spectra removes
+   the DC terms S(k)·(R_R + ΣR_n) and fixed-pattern fringes (`RollingBackground`);
+2. one fused gather (numba): cubic interpolation from raw samples onto the linear-k grid
+   (`fft_length` points over the same k-span), minus the resampled background, times the window and
+   e^{−iφ(κ)} and 1/Σwindow (so that a fringe of amplitude A reads A/2 in the A-scan);
+3. complex FFT (scipy.fft/pocketfft, in place); keep the first `depth_pixels` bins: the positive
+   depths, where the dispersion is compensated (the mirror side carries 2φ and is discarded);
+4. |X|² → dB → uint8 in one lookup: the float32's top 18 bits (exponent + 10 mantissa bits) index
+   a 256 KiB table, exact to 0.004 dB, no logarithm evaluated per pixel.
+
+Without numba the same steps run in numpy (≈5× slower), with identical results to float rounding.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from collections import deque
+
+import numpy as np
+import scipy.fft
+from numpy.typing import NDArray
+
+from octbot.oct.config import OctConfig
+
+try:  # numba is optional: the numpy path is the reference and the fallback
+    if os.environ.get("OCTBOT_NO_NUMBA"):
+        raise ImportError("disabled by OCTBOT_NO_NUMBA")
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+    HAVE_NUMBA = False
+
+LUT_SHIFT = 13  # float32 bits >> 13 keeps sign (0), 8 exponent and 10 mantissa bits
+LUT_SIZE = 1 << (32 - LUT_SHIFT - 1)  # positive floats only: 2^18 entries
+
+
+# --------------------------------------------------------------------------- calibration tables
+def raw_nu(samples: int) -> NDArray[np.float64]:
+    """The normalized raw sample coordinate ν = 2n/(N−1) − 1 ∈ [−1, 1]."""
+    return np.linspace(-1.0, 1.0, samples)
+
+
+def kappa_of_raw(coeffs: tuple[float, ...] | NDArray[np.float64], samples: int) -> NDArray:
+    """Normalized wavenumber κ of each raw sample from the k-linearization polynomial κ(ν)
+    (ascending powers of ν)."""
+    return np.polynomial.polynomial.polyval(raw_nu(samples), np.asarray(coeffs, dtype=float))
+
+
+def linear_kappa(points: int) -> NDArray[np.float64]:
+    """The linear-k grid the FFT runs on, in the same normalized units: κ' ∈ [−1, 1]."""
+    return np.linspace(-1.0, 1.0, points)
+
+
+TAPS = 4  # cubic convolution (Keys 1981, a = −1/2)
+
+
+def _keys(t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Keys' cubic convolution kernel (R. Keys, IEEE Trans. ASSP 29(6), 1981), a = −1/2."""
+    a = -0.5
+    t = np.abs(t)
+    return np.where(
+        t <= 1, (a + 2) * t**3 - (a + 3) * t**2 + 1,
+        np.where(t < 2, a * t**3 - 5 * a * t**2 + 8 * a * t - 4 * a, 0.0),
+    )
+
+
+def resampling_table(
+    coeffs: tuple[float, ...], samples: int, points: int
+) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
+    """For each linear-k point j, the first raw sample i_j and the TAPS weights w_jt with
+    value_j = Σ_t w_jt·raw[i_j + t]: cubic convolution in the raw sample index. Linear
+    interpolation would leave images of the deep fringes (≈0.4 cycles/sample at 6 mm) 20 dB above
+    the noise around a specular reflex; the cubic kernel suppresses them, for two more loads."""
+    kappa = kappa_of_raw(coeffs, samples)
+    if not np.all(np.diff(kappa) > 0):
+        raise ValueError(
+            f"k-linearization coefficients {tuple(coeffs)} are not monotonic over the sweep: "
+            "recalibrate (octbot calibrate oct)"
+        )
+    pos = np.interp(linear_kappa(points), kappa, np.arange(samples, dtype=float))
+    idx = np.clip(np.floor(pos).astype(np.int64) - 1, 0, samples - TAPS)
+    offsets = pos[:, None] - (idx[:, None] + np.arange(TAPS)[None, :])
+    weights = _keys(offsets)
+    weights /= weights.sum(axis=1, keepdims=True)  # exact at the ends, where taps are clipped
+    return idx.astype(np.int32), weights
+
+
+def window_values(name: str, points: int) -> NDArray[np.float64]:
+    j = np.arange(points)
+    x = 2 * math.pi * j / (points - 1)
+    match name:
+        case "hann":
+            return 0.5 - 0.5 * np.cos(x)
+        case "hamming":
+            return 0.54 - 0.46 * np.cos(x)
+        case "blackman":
+            return 0.42 - 0.5 * np.cos(x) + 0.08 * np.cos(2 * x)
+        case "none":
+            return np.ones(points)
+    raise ValueError(f"unknown window {name!r} (hann, hamming, blackman, none)")
+
+
+def dispersion_phase(c2_rad: float, c3_rad: float, points: int) -> NDArray[np.float64]:
+    """φ(κ') = c2·κ'² + c3·κ'³ on the linear-k grid (rad)."""
+    k = linear_kappa(points)
+    return c2_rad * k**2 + c3_rad * k**3
+
+
+def pixel_mm(cfg: OctConfig) -> float:
+    """Depth (air-equivalent) per output pixel: π/(M·dk) with dk = Δk/(M−1) on the linear grid."""
+    m = cfg.fft_length
+    return math.pi * (m - 1) / (m * cfg.sweep_k_span_per_mm)
+
+
+def db_lut(min_db: float, max_db: float) -> NDArray[np.uint8]:
+    """uint8 value of |X|² for every float32 bucket (sign 0, exponent, top 10 mantissa bits),
+    evaluated at the bucket's centre: 255·(10·log10|X|² − min)/(max − min), clipped."""
+    bits = (np.arange(LUT_SIZE, dtype=np.uint64) << LUT_SHIFT) | (1 << (LUT_SHIFT - 1))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        power = bits.astype(np.uint32).view(np.float32).astype(np.float64)  # NaN buckets too
+        db = 10.0 * np.log10(power)
+        scaled = np.round((db - min_db) * (255.0 / (max_db - min_db)))
+    scaled = np.nan_to_num(scaled, nan=0.0, posinf=255.0, neginf=0.0)
+    return np.clip(scaled, 0, 255).astype(np.uint8)
+
+
+def u8_to_db(value: NDArray | float, cfg: OctConfig) -> NDArray | float:
+    """The dB (re one count) that a uint8 pixel stands for (inverse of the display mapping)."""
+    return cfg.display_min_db + np.asarray(value, dtype=float) * (
+        (cfg.display_max_db - cfg.display_min_db) / 255.0
+    )
+
+
+def theoretical_psf(cfg: OctConfig, oversample: int = 16) -> tuple[NDArray, float]:
+    """The ideal axial point-spread |X(z)|² of this source and window (perfect k-linearization, no
+    dispersion, no noise), sampled at pixel/oversample, and its FWHM in µm (air-equivalent)."""
+    m = cfg.fft_length
+    kappa = linear_kappa(m)
+    dk_rel = kappa * cfg.sweep_k_span_per_mm / 2  # k − k_c
+    source = np.exp(-4 * math.log(2) * (dk_rel / cfg.source_fwhm_k_per_mm) ** 2)
+    spectrum = source * window_values(cfg.window, m)
+    psf = np.abs(np.fft.fft(spectrum, m * oversample)) ** 2
+    psf = np.fft.fftshift(psf)
+    step_um = pixel_mm(cfg) * 1e3 / oversample
+    return psf / psf.max(), fwhm(psf) * step_um
+
+
+def fwhm(profile: NDArray) -> float:
+    """Full width at half maximum of the main peak of a sampled profile, in samples (linear
+    interpolation of the half-maximum crossings)."""
+    p = np.asarray(profile, dtype=float)
+    i = int(np.argmax(p))
+    half = p[i] / 2
+    left = i
+    while left > 0 and p[left] > half:
+        left -= 1
+    right = i
+    while right < len(p) - 1 and p[right] > half:
+        right += 1
+    xl = left + (half - p[left]) / (p[left + 1] - p[left]) if p[left + 1] != p[left] else left
+    xr = right - 1 + (p[right - 1] - half) / (p[right - 1] - p[right]) if right > left else right
+    return float(xr - xl)
+
+
+# --------------------------------------------------------------------------------- background
+class RollingBackground:
+    """The background spectrum: the rolling average, over the last `bscans` blocks (B-scans), of
+    each block's per-sample median over (up to) 64 of its A-scans. The median rather than the mean
+    because a specular reflex (the corneal apex, a few A-scans at one depth) would otherwise enter
+    the mean coherently and, subtracted from every A-scan, draw a horizontal line across the
+    B-scan. Shared by the processing threads; `update` includes the block itself, so the very first
+    B-scan already has a background. Cost ≈0.25 ms per 512-A-scan block (a partial sort)."""
+
+    SUBSAMPLE = 64
+
+    def __init__(self, samples: int, bscans: int) -> None:
+        if bscans < 1:
+            raise ValueError("background_bscans must be at least 1")
+        self.samples = samples
+        self._ring: deque[NDArray[np.float64]] = deque()
+        self._bscans = bscans
+        self._sum = np.zeros(samples)
+        self._lock = threading.Lock()
+
+    @classmethod
+    def block_median(cls, raw: NDArray[np.uint16]) -> NDArray[np.float64]:
+        step = max(1, raw.shape[0] // cls.SUBSAMPLE)
+        sub = np.ascontiguousarray(raw[::step].T)  # (samples, m): partition along rows
+        m = sub.shape[1]
+        if m == 1:
+            return sub[:, 0].astype(np.float64)
+        k = m // 2
+        part = np.sort(sub, axis=1)  # 0.1 ms here; np.partition with two kth is 15× slower
+        if m % 2:
+            return part[:, k].astype(np.float64)
+        return (part[:, k - 1].astype(np.float64) + part[:, k]) / 2
+
+    def update(self, raw: NDArray[np.uint16]) -> NDArray[np.float64]:
+        block = self.block_median(raw)
+        with self._lock:
+            self._ring.append(block)
+            self._sum += block
+            if len(self._ring) > self._bscans:
+                self._sum -= self._ring.popleft()
+            return self._sum / len(self._ring)
+
+    def mean(self) -> NDArray[np.float64] | None:
+        with self._lock:
+            return None if not self._ring else self._sum / len(self._ring)
+
+    def reset(self) -> None:
+        with self._lock:
+            self._ring.clear()
+            self._sum[:] = 0
+
+
+# ------------------------------------------------------------------------------------- kernels
+def _prepare_numpy(raw, r0, r1, idx, coef, d, out):  # type: ignore[no-untyped-def]
+    # coef: (TAPS, points) complex64
+    block = raw[r0:r1].astype(np.float32)
+    np.multiply(block[:, idx], coef[0], out=out)
+    for t in range(1, coef.shape[0]):
+        out += block[:, idx + t] * coef[t]
+    out += d
+
+
+def _log_u8_numpy(spec, pixels, lut, out):  # type: ignore[no-untyped-def]
+    x = spec[:, :pixels]
+    power = (x.real * x.real + x.imag * x.imag).astype(np.float32)
+    np.take(lut, power.view(np.uint32) >> LUT_SHIFT, out=out)
+
+
+if HAVE_NUMBA:
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _prepare_numba(raw, r0, r1, idx, cf, dr, di, out_f):  # type: ignore[no-untyped-def]
+        # cf: (2·TAPS, points) float32 = re, im of each tap's coefficient; out_f: float32 view of
+        # the complex64 output (rows, 2·points), interleaved re, im
+        points = idx.shape[0]
+        for r in range(r1 - r0):
+            row = raw[r0 + r]
+            for j in range(points):
+                i = idx[j]
+                a0 = np.float32(row[i])
+                a1 = np.float32(row[i + 1])
+                a2 = np.float32(row[i + 2])
+                a3 = np.float32(row[i + 3])
+                out_f[r, 2 * j] = (a0 * cf[0, j] + a1 * cf[2, j] + a2 * cf[4, j]
+                                   + a3 * cf[6, j] + dr[j])
+                out_f[r, 2 * j + 1] = (a0 * cf[1, j] + a1 * cf[3, j] + a2 * cf[5, j]
+                                       + a3 * cf[7, j] + di[j])
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _log_u8_numba(spec_f, pixels, lut, out, scratch):  # type: ignore[no-untyped-def]
+        # spec_f: float32 view (rows, 2·points); scratch: float32 (pixels,)
+        bits = scratch.view(np.uint32)
+        for r in range(spec_f.shape[0]):
+            for p in range(pixels):
+                re = spec_f[r, 2 * p]
+                im = spec_f[r, 2 * p + 1]
+                scratch[p] = re * re + im * im
+            for p in range(pixels):
+                out[r, p] = lut[bits[p] >> 13]
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _prepare_t_numba(raw, r0, rows, idx, cf, dr, di, raw_t, spec_t):  # type: ignore[no-untyped-def]
+        # The B-scan path, vectorized across A-scans instead of along k (LLVM does not emit gathers
+        # for the k-direction lookups): transpose the block's rows into raw_t (samples, rows), then
+        # each linear-k point j is TAPS contiguous row-vectors times scalars. spec_t: float32 view
+        # (points, 2·rows) of complex64 (points, rows).
+        n_s = raw.shape[1]
+        for s in range(n_s):
+            dst = raw_t[s]
+            for r in range(rows):
+                dst[r] = np.float32(raw[r0 + r, s])
+        for j in range(idx.shape[0]):
+            i = idx[j]
+            a0 = raw_t[i]
+            a1 = raw_t[i + 1]
+            a2 = raw_t[i + 2]
+            a3 = raw_t[i + 3]
+            c0r, c0i, c1r, c1i = cf[0, j], cf[1, j], cf[2, j], cf[3, j]
+            c2r, c2i, c3r, c3i = cf[4, j], cf[5, j], cf[6, j], cf[7, j]
+            o = spec_t[j]
+            br = dr[j]
+            bi = di[j]
+            for r in range(rows):
+                o[2 * r] = a0[r] * c0r + a1[r] * c1r + a2[r] * c2r + a3[r] * c3r + br
+                o[2 * r + 1] = a0[r] * c0i + a1[r] * c1i + a2[r] * c2i + a3[r] * c3i + bi
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _log_u8_t_numba(spec_t, rows, pixels, lut, out, r0, scratch):  # type: ignore[no-untyped-def]
+        # spec_t: float32 view (points, 2·rows); out[r0 + r, p] = LUT[|X[p, r]|²]
+        bits = scratch.view(np.uint32)
+        for p in range(pixels):
+            src = spec_t[p]
+            for r in range(rows):
+                re = src[2 * r]
+                im = src[2 * r + 1]
+                scratch[r] = re * re + im * im
+            for r in range(rows):
+                out[r0 + r, p] = lut[bits[r] >> 13]
+
+
+# ---------------------------------------------------------------------------------- processor
+class Processor:
+    """Turns blocks of raw A-scans (uint16, N samples each) into log B-scan rows (uint8,
+    `depth_pixels` each). One instance per thread (it owns scratch buffers); the background may be
+    shared. k-linearization and dispersion coefficients default to the config's."""
+
+    def __init__(
+        self,
+        cfg: OctConfig,
+        background: RollingBackground | None = None,
+        *,
+        klin_coeffs: tuple[float, ...] | None = None,
+        dispersion_rad: tuple[float, float] | None = None,
+        use_numba: bool | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.samples = cfg.samples_per_ascan
+        self.points = cfg.fft_length
+        self.pixels = cfg.depth_pixels
+        self.pixel_mm = pixel_mm(cfg)
+        self.background = background or RollingBackground(self.samples, cfg.background_bscans)
+        if self.background.samples != self.samples:
+            raise ValueError("background has a different number of samples per A-scan")
+        self.use_numba = HAVE_NUMBA if use_numba is None else (use_numba and HAVE_NUMBA)
+        self.block = max(1, cfg.block_ascans)
+        self._lut = db_lut(cfg.display_min_db, cfg.display_max_db)
+        self._spec = np.empty((self.block, self.points), dtype=np.complex64)
+        self._scratch = np.empty(max(self.pixels, self.block), dtype=np.float32)
+        self._raw_t = np.empty((self.samples, self.block), dtype=np.float32)
+        self._spec_t: dict[int, NDArray[np.complex64]] = {}
+        self.set_calibration(
+            klin_coeffs if klin_coeffs is not None else cfg.klin_coeffs,
+            dispersion_rad
+            if dispersion_rad is not None
+            else (cfg.dispersion_c2_rad, cfg.dispersion_c3_rad),
+        )
+
+    def set_calibration(self, klin_coeffs: tuple[float, ...], dispersion_rad: tuple[float, float]):
+        """Rebuild the fused gather table (cheap: O(fft_length))."""
+        self.klin_coeffs = tuple(float(c) for c in klin_coeffs)
+        self.dispersion_rad = (float(dispersion_rad[0]), float(dispersion_rad[1]))
+        idx, weights = resampling_table(self.klin_coeffs, self.samples, self.points)
+        w = window_values(self.cfg.window, self.points)
+        phase = dispersion_phase(*self.dispersion_rad, self.points)
+        c = w * np.exp(-1j * phase) / w.sum()
+        self._idx = idx
+        self._weights = weights  # (points, TAPS)
+        self._c = c
+        self._coef = (weights.T * c[None, :]).astype(np.complex64)  # (TAPS, points)
+        parts = np.empty((2 * TAPS, self.points), dtype=np.float32)
+        parts[0::2] = self._coef.real
+        parts[1::2] = self._coef.imag
+        self._parts = parts
+
+    # ------------------------------------------------------------------------------ checks
+    def _check_raw(self, raw: NDArray) -> NDArray[np.uint16]:
+        if not isinstance(raw, np.ndarray):
+            raise TypeError(f"raw spectra must be a numpy array, got {type(raw).__name__}")
+        if raw.dtype != np.uint16:
+            raise TypeError(f"raw spectra must be uint16 digitizer samples, got {raw.dtype}")
+        if raw.ndim != 2 or raw.shape[1] != self.samples or raw.shape[0] < 1:
+            raise ValueError(
+                f"raw spectra must have shape (A-scans, {self.samples}), got {raw.shape}"
+            )
+        return np.ascontiguousarray(raw)
+
+    def _background_term(self, bg: NDArray[np.float64]) -> NDArray[np.complex64]:
+        """−(resampled background)·window·e^{−iφ}/Σw: the constant term of the fused gather."""
+        taps = self._idx[:, None] + np.arange(TAPS)[None, :]
+        bg_lin = (self._weights * bg[taps]).sum(axis=1)
+        d = (-bg_lin * self._c).astype(np.complex64)
+        self._d_parts = (np.ascontiguousarray(d.real), np.ascontiguousarray(d.imag))
+        return d
+
+    def _bg(self, raw: NDArray[np.uint16], background: NDArray | None, update: bool) -> NDArray:
+        if background is not None:
+            bg = np.asarray(background, dtype=np.float64)
+            if bg.shape != (self.samples,):
+                raise ValueError(f"background must have shape ({self.samples},), got {bg.shape}")
+            return bg
+        if update:
+            return self.background.update(raw)
+        mean = self.background.mean()
+        return RollingBackground.block_median(raw) if mean is None else mean
+
+    def _prepare(self, raw: NDArray[np.uint16], r0: int, r1: int, d: NDArray, out: NDArray):
+        if self.use_numba:
+            dr, di = self._d_parts  # set with `d` by _background_term
+            _prepare_numba(raw, r0, r1, self._idx, self._parts, dr, di, out.view(np.float32))
+        else:
+            _prepare_numpy(raw, r0, r1, self._idx, self._coef, d, out)
+
+    # ------------------------------------------------------------------------------ public
+    def spectra(
+        self, raw: NDArray, *, background: NDArray | None = None, update_background: bool = False
+    ) -> NDArray[np.complex64]:
+        """Linearized, background-subtracted, windowed, dispersion-compensated spectra (A-scans,
+        fft_length), complex64: the FFT's input (for calibration and tests)."""
+        raw = self._check_raw(raw)
+        d = self._background_term(self._bg(raw, background, update_background))
+        out = np.empty((raw.shape[0], self.points), dtype=np.complex64)
+        self._prepare(raw, 0, raw.shape[0], d, out)
+        return out
+
+    def complex_depth(
+        self, raw: NDArray, *, background: NDArray | None = None, update_background: bool = False
+    ) -> NDArray[np.complex64]:
+        """The complex A-scans (A-scans, depth_pixels), normalized so a fringe of amplitude A counts
+        has |X| = A/2 at its depth (before the log)."""
+        spec = self.spectra(raw, background=background, update_background=update_background)
+        return scipy.fft.fft(spec, axis=1, workers=1, overwrite_x=True)[:, : self.pixels]
+
+    def bscan(
+        self,
+        raw: NDArray,
+        out: NDArray[np.uint8] | None = None,
+        *,
+        background: NDArray | None = None,
+        update_background: bool = True,
+    ) -> NDArray[np.uint8]:
+        """Raw block (A-scans, samples) uint16 → log B-scan rows (A-scans, depth_pixels) uint8.
+        `out` (preallocated, C-contiguous uint8) is filled and returned. Depth increases with the
+        column index; pixel 0 is the zero delay."""
+        raw = self._check_raw(raw)
+        n = raw.shape[0]
+        if out is None:
+            out = np.empty((n, self.pixels), dtype=np.uint8)
+        elif out.dtype != np.uint8 or out.shape != (n, self.pixels) or not out.flags.c_contiguous:
+            raise ValueError(
+                f"out must be a C-contiguous uint8 array of shape {(n, self.pixels)}, "
+                f"got {out.dtype} {out.shape}"
+            )
+        d = self._background_term(self._bg(raw, background, update_background))
+        if self.use_numba:
+            self._bscan_numba(raw, out)
+            return out
+        for r0 in range(0, n, self.block):
+            r1 = min(n, r0 + self.block)
+            spec = self._spec[: r1 - r0]
+            self._prepare(raw, r0, r1, d, spec)
+            spec = scipy.fft.fft(spec, axis=1, workers=1, overwrite_x=True)
+            if self.use_numba:
+                _log_u8_numba(spec.view(np.float32), self.pixels, self._lut, out[r0:r1],
+                              self._scratch)
+            else:
+                _log_u8_numpy(spec, self.pixels, self._lut, out[r0:r1])
+        return out
+
+    def _bscan_numba(self, raw: NDArray[np.uint16], out: NDArray[np.uint8]) -> None:
+        """Blocks in the (k, A-scan) layout: gather across A-scans, FFT along axis 0 (pocketfft
+        runs several transforms at once in SIMD there), log LUT writing the rows back."""
+        dr, di = self._d_parts
+        n = raw.shape[0]
+        for r0 in range(0, n, self.block):
+            rows = min(self.block, n - r0)
+            spec_t = self._spec_t.get(rows)
+            if spec_t is None:
+                spec_t = self._spec_t[rows] = np.empty((self.points, rows), dtype=np.complex64)
+            _prepare_t_numba(raw, r0, rows, self._idx, self._parts, dr, di, self._raw_t,
+                             spec_t.view(np.float32))
+            spec_t = scipy.fft.fft(spec_t, axis=0, workers=1, overwrite_x=True)
+            _log_u8_t_numba(spec_t.view(np.float32), rows, self.pixels, self._lut, out, r0,
+                            self._scratch)
+
+    def warm_up(self) -> None:
+        """Compile the numba kernels now (a second or two, once per process and cache)."""
+        raw = np.full((2, self.samples), 2048, dtype=np.uint16)
+        self.bscan(raw, update_background=False, background=np.full(self.samples, 2048.0))

@@ -1,0 +1,135 @@
+"""The OCT engine inside the daemon: it runs the engine's threads, hops each processed B-scan and
+volume onto the asyncio loop (one `call_soon_threadsafe` each, so SharedState is only written from
+the loop's thread) and takes the operator's OCT commands (live B-scans on/off, acquire a volume).
+
+Nothing here runs on the 4 ms path: acquisition, synthesis, processing and the volume metrics all
+run in the engine's worker threads; the loop only stores references."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from concurrent.futures import Future
+
+import numpy as np
+
+from octbot.oct import scan as scan_patterns
+from octbot.oct.config import OctConfig
+from octbot.oct.engine import BScan, OctEngine, RawSource
+from octbot.oct.metrics import volume_metrics
+from octbot.oct.volume import Volume
+from octbot.state import BScanImage, SharedState, VolumeImages
+
+log = logging.getLogger("octbot.oct")
+
+
+class OctService:
+    name = "oct"
+
+    def __init__(self, cfg: OctConfig, source: RawSource, state: SharedState, *,
+                 live: bool = True) -> None:
+        self.cfg = cfg
+        self.state = state
+        self._live_on_start = live
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.engine = OctEngine(cfg, source, on_bscan=self._on_bscan, on_volume=self._on_volume)
+        self._volume_futures: list[Future[Volume]] = []
+
+    # ---------------------------------------------------------------------- worker threads
+    def _on_bscan(self, b: BScan) -> None:
+        width = self.cfg.scan_width_mm if b.pattern == "raster" else self.cfg.cross_length_mm
+        img = BScanImage(
+            t_s=b.t_s,
+            kind=b.pattern,
+            index=b.index,
+            image_u8=np.ascontiguousarray(b.image.T),  # depth × lateral, as displayed
+            width_mm=width,
+            depth_mm=self.cfg.depth_window_mm,
+            db_range=(self.cfg.display_min_db, self.cfg.display_max_db),
+        )
+        self._hop(self._publish_bscan, img)
+
+    def _on_volume(self, v: Volume) -> None:
+        m = volume_metrics(v.data, v.mip, self.cfg, v.pixel_mm, v.extent_mm)
+        mid = v.data.shape[0] // 2
+        images = VolumeImages(
+            t_s=v.t_start_s,
+            mip_u8=v.mip,
+            middle_bscan_u8=np.ascontiguousarray(v.data[mid].T),
+            width_mm=v.extent_mm[0],
+            height_mm=v.extent_mm[1],
+            depth_mm=self.cfg.depth_window_mm,
+            metrics={
+                "apex_found": float(m.apex.found),
+                "apex_depth_mm": m.apex.depth_mm,
+                "apex_y_mm": m.apex.lateral_mm[0],
+                "apex_z_mm": m.apex.lateral_mm[1],
+                "pupil_found": float(m.pupil.found),
+                "pupil_y_mm": m.pupil.centre_mm[0],
+                "pupil_z_mm": m.pupil.centre_mm[1],
+                "pupil_diameter_mm": m.pupil.diameter_mm,
+                "brightness_u8": m.brightness_u8,
+                "missing_bscans": float(v.missing),
+            },
+        )
+        self._hop(self._publish_volume, images)
+
+    def _hop(self, fn, arg) -> None:  # type: ignore[no-untyped-def]
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(fn, arg)
+
+    # ------------------------------------------------------------------------- loop thread
+    def _publish_bscan(self, img: BScanImage) -> None:
+        self.state.bscan.put(img, self._now())
+        h = self.state.device(self.name)
+        h.samples += 1
+        h.last_t_s = img.t_s
+
+    def _publish_volume(self, images: VolumeImages) -> None:
+        self.state.volume.put(images, self._now())
+
+    def _now(self) -> float:
+        return self._loop.time() if self._loop is not None else 0.0
+
+    async def connect(self) -> None:
+        self._loop = asyncio.get_running_loop()
+
+    async def close(self) -> None:
+        await asyncio.to_thread(self.engine.stop)
+
+    async def run(self, state: SharedState) -> None:
+        """The engine's own threads do the work; this task watches them for failures."""
+        h = state.device(self.name)
+        self.engine.start()
+        if self._live_on_start:
+            self.engine.live()
+        h.link = "up"
+        errors = 0
+        try:
+            while True:
+                await asyncio.sleep(0.5)
+                s = self.engine.stats()
+                if s.get("errors", 0) > errors:
+                    errors = int(s["errors"])
+                    h.errors = errors
+                    h.last_error = self.engine.last_error
+                    log.error("OCT acquisition error: %s", self.engine.last_error)
+        finally:
+            await asyncio.to_thread(self.engine.stop)
+
+    # ---------------------------------------------------------------------------- commands
+    def live(self, on: bool) -> None:
+        if on:
+            self.engine.live()
+        else:
+            self.engine.pause()
+
+    def acquire_volume(self) -> Future[Volume]:
+        fut = self.engine.acquire_volume(scan_patterns.raster(self.cfg))
+        self._volume_futures.append(fut)
+        del self._volume_futures[:-4]
+        return fut
+
+    def stats(self) -> dict[str, float]:
+        return self.engine.stats()

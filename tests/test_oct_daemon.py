@@ -1,0 +1,75 @@
+"""The OCT engine inside the daemon on the real clock: live B-scans reach SharedState, a volume
+can be acquired through the command path, and the control loop keeps running meanwhile."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from octbot import config
+from octbot.clock import PreciseClock
+from octbot.daemon import Daemon
+
+
+def _run(cfg: config.Config, script):  # type: ignore[no-untyped-def]
+    async def main():  # type: ignore[no-untyped-def]
+        clock = PreciseClock()
+        d = Daemon(cfg, clock)
+        await d.start()
+        try:
+            return await script(d)
+        finally:
+            await d.stop()
+            clock.close()
+
+    return asyncio.run(main())
+
+
+def test_live_bscans_reach_shared_state(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await asyncio.sleep(1.0)
+        n0, t0 = d.state.bscan.seq, d.clock.now()
+        await asyncio.sleep(2.0)
+        rate = (d.state.bscan.seq - n0) / (d.clock.now() - t0)
+        return rate, d.state.bscan.get(), d.loop.stats.cycles
+
+    rate, img, cycles = _run(cfg, script)
+    assert rate >= 10.0  # the target (≥ 20 Hz) is the benchmark's to report; this checks the path
+    assert img is not None and img.image_u8.dtype == np.uint8
+    assert img.image_u8.shape == (cfg.oct.depth_pixels, cfg.oct.ascans_per_bscan)
+    assert img.kind == "cross"
+    assert cycles > 500  # the control loop ran all along
+
+
+def test_acquire_a_volume_through_the_command_path(cfg: config.Config) -> None:
+    c = config.replace(cfg, oct={"bscans_per_volume": 32, "ascans_per_bscan": 128})
+
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await asyncio.sleep(2.5)  # aligned by then
+        d.command("acquire")
+        for _ in range(100):
+            await asyncio.sleep(0.1)
+            if d.state.volume.get() is not None:
+                break
+        d.command("live", "off")
+        with pytest.raises(ValueError, match="live must be"):
+            d.command("live", "maybe")
+        return d.state.volume.get()
+
+    vol = _run(c, script)
+    assert vol is not None
+    assert vol.mip_u8.shape == (32, 128)
+    assert vol.metrics["apex_found"] == 1.0
+    assert abs(vol.metrics["pupil_y_mm"]) < 0.5 and abs(vol.metrics["pupil_z_mm"]) < 0.5
+
+
+def test_oct_commands_need_the_engine(cfg: config.Config) -> None:
+    off = config.replace(cfg, daemon={"oct": False})
+
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        with pytest.raises(ValueError, match="OCT engine is not running"):
+            d.command("acquire")
+
+    _run(off, script)
