@@ -52,7 +52,11 @@ def blink_closure(t_s: float, cfg: ImageSimConfig) -> float:
 
 
 class ImageEyeCamera(SimDevice):
-    """A rendered D415 with the eye tracker of its designated eye (paper: one camera per eye)."""
+    """A rendered D415 with the eye trackers behind it. Its designated eye (paper: one camera per
+    eye, placed for a clear view of it) and, where the face detector also finds it, the other eye:
+    the measurement-level twin reports both too, and eq. (1)'s moving average then runs over both
+    cameras' estimates of the target eye (≈38 fps together, which is what gives the paper's 1.1 Hz
+    eye-mode bandwidth with m = 15)."""
 
     def __init__(self, world: SimWorld, clock: Clock, side: str, rng_index: int,
                  image_cfg: ImageSimConfig | None = None) -> None:
@@ -68,6 +72,8 @@ class ImageEyeCamera(SimDevice):
         )
         self.tracker = EyeTracker(self.camera, "left" if side == "left" else "right",
                                   depth_unit_mm=self.icfg.depth_unit_mm)
+        other = "right" if side == "left" else "left"
+        self.other_tracker = EyeTracker(self.camera, other, depth_unit_mm=self.icfg.depth_unit_mm)
         self.last: EyeTrack | None = None
         self.frame_hook: Callable[[RGBDFrame], RGBDFrame] | None = None  # test hook: spoil frames
 
@@ -80,18 +86,23 @@ class ImageEyeCamera(SimDevice):
         frame = self.renderer.render(head, w.robot.position_mm)
         return frame if self.frame_hook is None else self.frame_hook(frame)
 
-    def track(self, t_s: float, frame: RGBDFrame) -> EyeEstimate:
+    def _run_tracker(self, tracker: EyeTracker, frame: RGBDFrame) -> EyeTrack:
         try:
-            res = self.tracker.track(frame.ir, frame.depth_mm)
+            return tracker.track(frame.ir, frame.depth_mm)
         except Exception as exc:  # a tracker bug on one frame must not stop the camera
             log.warning("%s: tracking failed: %s", self.name, exc)
-            self.tracker.reset()
-            res = EyeTrack("lost", reason=f"tracker error: {exc}")
+            tracker.reset()
+            return EyeTrack("lost", reason=f"tracker error: {exc}")
+
+    def track(self, t_s: float, frame: RGBDFrame) -> EyeEstimate:
+        res = self._run_tracker(self.tracker, frame)
+        other = self._run_tracker(self.other_tracker, frame)
         self.last = res
-        pos = res.position_mm if res.status == "found" else None
-        if self.tracker.eye == "left":
-            return EyeEstimate(t_s, self.side, pos, None)
-        return EyeEstimate(t_s, self.side, None, pos)
+        pos = {
+            self.tracker.eye: res.position_mm if res.status == "found" else None,
+            self.other_tracker.eye: other.position_mm if other.status == "found" else None,
+        }
+        return EyeEstimate(t_s, self.side, pos["left"], pos["right"])
 
     async def run(self, state: SharedState) -> None:
         slot = state.eye_left if self.side == "left" else state.eye_right
