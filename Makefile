@@ -14,10 +14,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# system packages the tests need: Debian's chromium for the console's browser tests
+SYSDEPS := $(VENV)/.sysdeps
+$(SYSDEPS): $(STAMP)
+	command -v chromium >/dev/null 2>&1 || { apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; }
+	touch $(SYSDEPS)
+
 serve: $(STAMP)
 	$(BIN)/octbot serve $(ARGS)
 
-test: $(STAMP)
+test: $(STAMP) $(SYSDEPS)
 	$(BIN)/ruff check src tests
 	$(BIN)/python -m pytest -q
 

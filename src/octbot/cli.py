@@ -39,8 +39,9 @@ async def _serve(cfg: config_mod.Config, headless: bool, duration: float | None)
     if not headless:
         from octbot.ui.console import Console
 
-        # read_only_remote: refuse control from other machines until the [ui] config decides
-        console = Console(daemon, cfg.daemon.host, cfg.daemon.port, read_only_remote=True)
+        console = Console(
+            daemon, cfg.daemon.host, cfg.daemon.port, read_only_remote=cfg.ui.read_only_remote
+        )
     where = "headless" if console is None else f"console on {console.url}"
     print(
         f"octbot serve: {cfg.source} rig, mode={cfg.control.mode}, "
@@ -97,7 +98,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------- bench
-BENCHES = ("loop", "oct", "pupil", "eye")
+BENCHES = ("loop", "oct", "pupil", "eye", "console")
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -111,6 +112,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             from octbot.bench import oct as bench_oct
 
             result = bench_oct.run(cfg=cfg.oct)
+        case "console":
+            from octbot.ui import bench as bench_console
+
+            result = bench_console.run(args.seconds, cfg=cfg)
         case "pupil":
             from octbot.bench import pupil as bench_pupil
 

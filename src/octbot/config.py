@@ -437,6 +437,11 @@ class DaemonConfig:
 
 
 @dataclass(frozen=True)
+class UiConfig:
+    read_only_remote: bool
+
+
+@dataclass(frozen=True)
 class Config:
     control: ControlConfig
     safety: SafetyConfig
@@ -445,6 +450,7 @@ class Config:
     experiments: ExperimentsConfig
     daemon: DaemonConfig
     oct: OctConfig
+    ui: UiConfig
     source: str = field(default="<built-in>", compare=False)
 
     @property

@@ -1,0 +1,204 @@
+"""The console without a browser: its command path (the gate, and the button callbacks called as
+viser calls them), and its snapshot → render pipeline on the real clock with synthetic images."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+from octbot import config
+from octbot.clock import PreciseClock
+from octbot.daemon import Daemon
+from octbot.state import BScanImage, VolumeImages
+from octbot.ui import bench, snapshot
+from octbot.ui.commands import CommandGate
+from octbot.ui.console import Console
+
+
+def own_error(daemon: Daemon, name: str, value: str | None = None) -> str | None:
+    """What the daemon itself says to `name` (None: it accepts it): the text the console shows."""
+    try:
+        daemon.command(name, value)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+@pytest.fixture
+def manual_cfg() -> config.Config:
+    """Armed by the operator, and without the OCT engine (where the daemon has one), so the
+    images under test are the ones the test publishes."""
+    cfg = config.replace(config.load(), control={"auto_arm": False})
+    if hasattr(cfg.daemon, "oct"):
+        cfg = config.replace(cfg, daemon={"oct": False})
+    return cfg
+
+
+@dataclass
+class FakeClient:
+    """Stands in for viser's ClientHandle: records the notifications it is sent."""
+
+    notes: list[tuple[str, str]] = field(default_factory=list)
+
+    def add_notification(self, title: str, body: str, **_: Any) -> None:
+        self.notes.append((title, body))
+
+
+@dataclass
+class FakeEvent:
+    client: FakeClient | None
+    client_id: int = 12345  # no such connection: its address is unknown
+
+
+async def test_gate_runs_commands_on_the_daemons_loop(manual_cfg: config.Config) -> None:
+    clock = PreciseClock()
+    daemon = Daemon(manual_cfg, clock)
+    seen: list[str] = []
+
+    def command(name: str, value: str | None) -> None:
+        seen.append(threading.current_thread().name)
+        daemon.command(name, value)
+
+    gate = CommandGate(command, read_only_remote=True)
+    assert gate.execute("arm") == "the daemon is not running"
+    gate.attach(asyncio.get_running_loop())
+    assert await asyncio.to_thread(gate.execute, "arm") is None
+    assert daemon.ops.armed
+    assert seen == [threading.current_thread().name]  # run here, on the loop, not in the caller
+    assert await asyncio.to_thread(gate.execute, "mode", "pupil") is None
+    assert daemon.ops.mode == "pupil"
+    # bad input: the daemon's own ValueError text, for the operator to read
+    assert await gate.submit("mode", "fast", "127.0.0.1") == (
+        "mode must be one of eye, pupil, pupil+aiming, got 'fast'"
+    )
+    assert await gate.submit("acquire", None, "::1") == own_error(daemon, "acquire")
+    assert await gate.submit("record", "on", "127.0.0.1") == "unknown command 'record'"
+    # a client elsewhere is refused before anything reaches the daemon
+    refused = await gate.submit("stop", None, "192.168.1.20")
+    assert refused is not None and refused.startswith("read-only")
+    assert not daemon.ops.estop and len(seen) == 5
+    assert await gate.submit("stop", None, "127.0.0.1") is None
+    assert daemon.ops.estop and not daemon.ops.armed
+    assert "latched" in str(await gate.submit("arm", None, "127.0.0.1"))
+    clock.close()
+
+
+async def test_without_read_only_a_remote_client_may_command(manual_cfg: config.Config) -> None:
+    daemon = Daemon(manual_cfg, PreciseClock())
+    gate = CommandGate(daemon.command, read_only_remote=False)
+    gate.attach(asyncio.get_running_loop())
+    assert await gate.submit("arm", None, "192.168.1.20") is None
+    assert daemon.ops.armed
+
+
+@pytest.mark.parametrize("read_only", [False, True])
+async def test_button_callbacks_reach_the_daemon_or_say_why_not(
+    manual_cfg: config.Config, read_only: bool
+) -> None:
+    clock = PreciseClock()
+    daemon = Daemon(manual_cfg, clock)
+    console = Console(daemon, "127.0.0.1", bench.free_port(), read_only_remote=read_only)
+    try:
+        console.gate.attach(asyncio.get_running_loop())
+        client = FakeClient()
+        await console.panels._send("arm")(FakeEvent(client))
+        await console.panels._send("acquire")(FakeEvent(client))
+        if read_only:  # the fake client's address is unknown: treated as remote
+            assert not daemon.ops.armed
+            assert [t for t, _ in client.notes] == ["'arm' refused", "'acquire' refused"]
+            assert all(b.startswith("read-only") for _, b in client.notes)
+        else:
+            assert daemon.ops.armed
+            assert client.notes == [("'acquire' refused", own_error(daemon, "acquire"))]
+            console.panels.mode.value = "eye"  # the console's own sync (client None): no command
+            assert daemon.ops.mode == manual_cfg.control.mode
+            await console.panels._on_mode(FakeEvent(client))  # the operator picked "eye"
+            assert daemon.ops.mode == "eye"
+            assert console.panels.motion is not None and console.panels.speed is not None
+            console.panels.motion.value = "pursuit"
+            console.panels.speed.value = 20.0
+            await console.panels._on_motion(FakeEvent(client))
+            assert daemon.rig.world is not None
+            assert type(daemon.rig.world.head.profile).__name__ == "Pursuit"
+            assert daemon.rig.world.head.profile.velocity_mm_s == 20.0  # type: ignore[attr-defined]
+            console.panels.record.value = True
+            await console.panels._toggle(console.panels.record, "record")(FakeEvent(client))
+            assert console.panels.record.value is False  # recording does not exist yet
+            assert client.notes[-1] == ("'record' refused", "unknown command 'record'")
+    finally:
+        console.close()
+        clock.close()
+
+
+async def test_console_renders_snapshots_of_a_running_daemon(manual_cfg: config.Config) -> None:
+    clock = PreciseClock()
+    daemon = Daemon(manual_cfg, clock)
+    console = Console(daemon, "127.0.0.1", bench.free_port(), read_only_remote=True)
+    await daemon.start()
+    task = asyncio.create_task(console.run())
+    try:
+        await asyncio.sleep(0.5)
+        assert console.frames > 5 and console.render_errors == 0
+        assert "latest" not in console.panels._shown  # nothing published: the placeholder stays
+        frames = bench.synthetic_bscans(2)
+        t = clock.now()
+        daemon.state.bscan.put(BScanImage(t, "cross-y", 3, frames[0], 12.0, 7.4, (-25, 45)), t)
+        daemon.state.volume.put(
+            VolumeImages(t, frames[1][:512], frames[1], 12.0, 12.0, 7.4, {"usable": 1.0}), t
+        )
+        await asyncio.sleep(0.3)
+        assert console.panels._shown["cross-y"][0] == daemon.state.bscan.seq
+        assert console.panels._shown["latest"][0] == daemon.state.bscan.seq
+        assert "volume" in console.panels._shown
+        assert "usable" in console.panels.volume_metrics.content
+        daemon.state.bscan.put(BScanImage(t, "raster", 4, frames[1], 12.0, 7.4, (-25, 45)), t)
+        await asyncio.sleep(0.3)
+        assert console.panels._shown["latest"][0] == daemon.state.bscan.seq
+        assert "cross-z" not in console.panels._shown  # a raster B-scan is not a cross one
+        # the contrast control re-draws the image it changes
+        console.panels.contrast.value = (0.0, 30.0)
+        await asyncio.sleep(0.3)
+        assert console.panels._shown["latest"][1] == (0.0, 30.0)
+        # the scene follows the robot's feedback
+        robot = daemon.state.robot.get()
+        assert robot is not None
+        assert console.scene.focal.pos is not None
+        np.testing.assert_allclose(console.scene.focal.pos[0], robot.position_mm[0] + 93.0, atol=2)
+        # plots hold the scanner's path
+        assert console.panels.history.position.n > 5
+        assert console.render_errors == 0
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        console.close()
+        console.close()  # idempotent
+        await daemon.stop()
+        clock.close()
+    assert not console._worker.is_alive()
+    assert console.gate.execute("arm") == "the daemon is not running"
+
+
+async def test_snapshot_copies_only_what_is_new(manual_cfg: config.Config) -> None:
+    clock = PreciseClock()
+    daemon = Daemon(manual_cfg, clock)
+    await daemon.start()
+    try:
+        await asyncio.sleep(0.1)
+        first = snapshot.take(daemon, 0, 0)
+        assert first.control is not None and first.control_new[-1] is first.control
+        daemon.report_fault("test fault")
+        await asyncio.sleep(0.05)
+        second = snapshot.take(daemon, first.control_seq, first.faults_seen)
+        assert 0 < len(second.control_new) < len(first.control_new) + 50
+        assert second.control_new[0].t_s > first.control.t_s
+        assert second.faults_new == ["test fault"]
+        assert second.truth is not None and second.truth.present
+        assert {d.name for d in second.devices} >= {"robot", "eye_camera_left", "pupil_cameras"}
+    finally:
+        await daemon.stop()
+        clock.close()
