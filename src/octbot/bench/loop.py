@@ -47,20 +47,25 @@ async def _run(cfg: Config, seconds: float) -> dict[str, Any]:
     finally:
         clock.close()
     stats = daemon.loop.stats
-    jitter_ms = stats.jitter_s.values()[25:] * 1e3  # the first 0.1 s is start-up
-    step_us = stats.step_s.values()[25:] * 1e6
+    # the first 0.1 s is start-up
+    out = {"bench": "loop", "seconds": seconds, "cycles": stats.cycles, "missed": stats.missed}
+    out.update(loop_figures(stats.jitter_s.values()[25:], stats.step_s.values()[25:], cfg))
+    status = daemon.state.control.get()
+    out["final_state"] = status.state if status else None
+    out["bscans_published"] = daemon.state.bscan.seq
+    return out
+
+
+def loop_figures(jitter_s: np.ndarray, step_s: np.ndarray, cfg: Config) -> dict[str, float]:
+    """The loop benchmark's figures from wake-up lateness and step durations (seconds)."""
+    jitter_ms, step_us = jitter_s * 1e3, step_s * 1e6
     return {
-        "bench": "loop",
-        "seconds": seconds,
-        "cycles": stats.cycles,
-        "missed": stats.missed,
         "period_ms": cfg.control.period_s * 1e3,
         "jitter_p50_ms": round(float(np.percentile(jitter_ms, 50)), 4),
         "jitter_p99_ms": round(float(np.percentile(jitter_ms, 99)), 4),
         "jitter_max_ms": round(float(jitter_ms.max()), 4),
         "step_us_p50": round(float(np.percentile(step_us, 50)), 1),
         "step_us_p99": round(float(np.percentile(step_us, 99)), 1),
-        "final_state": daemon.state.control.get().state if daemon.state.control.get() else None,
     }
 
 

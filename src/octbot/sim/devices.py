@@ -240,6 +240,10 @@ class SimEyeCamera(SimDevice):
                 out[eye] = None
         return EyeEstimate(t_s, self.side, out["left"], out["right"])
 
+    async def estimate(self, t_s: float) -> EyeEstimate:
+        """The estimate from the frame taken at `t_s` (the image twin renders and tracks here)."""
+        return self.measure(t_s)
+
     async def run(self, state: SharedState) -> None:
         slot = state.eye_left if self.side == "left" else state.eye_right
         health = state.device(self.name)
@@ -255,7 +259,8 @@ class SimEyeCamera(SimDevice):
             health.last_t_s = est.t_s
 
         async for t in self._periodic(self.cfg.fps, phase):
-            loop.call_at(t + latency, publish, self.measure(t))
+            est = await self.estimate(t)
+            loop.call_at(max(t + latency, self.clock.now()), publish, est)
 
 
 class SimPupilCameras(SimDevice):

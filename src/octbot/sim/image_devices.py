@@ -21,7 +21,7 @@ import numpy as np
 from octbot.camera import Array
 from octbot.clock import Clock
 from octbot.sim.calibration_sim import eye_camera
-from octbot.sim.devices import SimDevice
+from octbot.sim.devices import SimDevice, SimEyeCamera
 from octbot.sim.image_config import ImageSimConfig
 from octbot.sim.render_eye import EyeCameraRenderer, RGBDFrame
 from octbot.sim.render_pupil import EyeAppearance, PupilCameraRenderer, pupil_cameras
@@ -51,7 +51,7 @@ def blink_closure(t_s: float, cfg: ImageSimConfig) -> float:
     return 1.0 - abs(2 * phase / d - 1.0)
 
 
-class ImageEyeCamera(SimDevice):
+class ImageEyeCamera(SimEyeCamera):
     """A rendered D415 with the eye trackers behind it. Its designated eye (paper: one camera per
     eye, placed for a clear view of it) and, where the face detector also finds it, the other eye:
     the measurement-level twin reports both too, and eq. (1)'s moving average then runs over both
@@ -60,9 +60,7 @@ class ImageEyeCamera(SimDevice):
 
     def __init__(self, world: SimWorld, clock: Clock, side: str, rng_index: int,
                  image_cfg: ImageSimConfig | None = None) -> None:
-        super().__init__(world, clock)
-        self.name = f"eye_camera_{side}"
-        self.side = side
+        super().__init__(world, clock, side, rng_index)  # rate, phase, latency and publishing
         self.icfg = image_cfg or world.cfg.sim.image
         self.cfg = world.cfg.sim.eye_camera
         self.camera = eye_camera(world.cfg, side, self.icfg)
@@ -104,23 +102,9 @@ class ImageEyeCamera(SimDevice):
         }
         return EyeEstimate(t_s, self.side, pos["left"], pos["right"])
 
-    async def run(self, state: SharedState) -> None:
-        slot = state.eye_left if self.side == "left" else state.eye_right
-        health = state.device(self.name)
-        health.link = "up"
-        loop = asyncio.get_running_loop()
-        latency = self.cfg.latency_ms * 1e-3
-        phase = 0.5 / self.cfg.fps if self.side == "right" else 0.0
-
-        def publish(est: EyeEstimate) -> None:
-            slot.put(est, self.clock.now())
-            health.samples += 1
-            health.last_t_s = est.t_s
-
-        async for t in self._periodic(self.cfg.fps, phase):
-            frame = self.capture(t)
-            est = await _compute(self.clock, lambda t=t, f=frame: self.track(t, f))
-            loop.call_at(max(t + latency, self.clock.now()), publish, est)
+    async def estimate(self, t_s: float) -> EyeEstimate:
+        frame = self.capture(t_s)
+        return await _compute(self.clock, lambda: self.track(t_s, frame))
 
 
 class ImagePupilCameras(SimDevice):

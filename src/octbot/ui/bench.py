@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from octbot import config as config_mod
-from octbot.bench.loop import machine_stalls
+from octbot.bench.loop import loop_figures, machine_stalls
 from octbot.clock import PreciseClock
 from octbot.config import Config
 from octbot.daemon import Daemon
@@ -182,8 +182,6 @@ async def _run(
     ring = stats.jitter_s
     size = len(ring.data)
     idx = np.arange(max(n0, n1 - size), n1) % size
-    jitter_ms = ring.data[idx] * 1e3
-    step_us = stats.step_s.data[idx] * 1e6
     snap_us = np.array(console.snapshot_s) * 1e6
     self_cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
     return {
@@ -194,12 +192,7 @@ async def _run(
         "browser_nice": browser_nice,
         "cycles": c1 - c0,
         "missed": m1 - m0,
-        "period_ms": cfg.control.period_s * 1e3,
-        "jitter_p50_ms": round(float(np.percentile(jitter_ms, 50)), 4),
-        "jitter_p99_ms": round(float(np.percentile(jitter_ms, 99)), 4),
-        "jitter_max_ms": round(float(jitter_ms.max()), 4),
-        "step_us_p50": round(float(np.percentile(step_us, 50)), 1),
-        "step_us_p99": round(float(np.percentile(step_us, 99)), 1),
+        **loop_figures(ring.data[idx], stats.step_s.data[idx], cfg),
         "console_fps": round(frames / wall, 1),
         "bscan_source": "synthetic" if engine is None else "oct engine",
         "bscans_published_hz": round((daemon.state.bscan.seq - s0) / wall, 1),
