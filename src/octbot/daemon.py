@@ -84,7 +84,9 @@ def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
         recorder = GeometryRecorder()
         digitizer = SimDigitizer(cfg.oct, recorder, RigOptics.from_config(cfg), seed=cfg.sim.seed)
         rig.helpers.append(GeometryFeed(world, clock, recorder))  # type: ignore[arg-type]
-        rig.oct = OctService(cfg.oct, digitizer, state, live=cfg.daemon.oct_live)
+        rig.oct = OctService(
+            cfg.oct, digitizer, state, live=cfg.daemon.oct_live, ready=lambda: not recorder.empty
+        )
     return rig
 
 

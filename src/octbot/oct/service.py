@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 from concurrent.futures import Future
 
 import numpy as np
@@ -27,10 +28,11 @@ class OctService:
     name = "oct"
 
     def __init__(self, cfg: OctConfig, source: RawSource, state: SharedState, *,
-                 live: bool = True) -> None:
+                 live: bool = True, ready: Callable[[], bool] | None = None) -> None:
         self.cfg = cfg
         self.state = state
         self._live_on_start = live
+        self._ready = ready  # e.g. the simulated digitizer has its first geometry
         self._loop: asyncio.AbstractEventLoop | None = None
         self.engine = OctEngine(cfg, source, on_bscan=self._on_bscan, on_volume=self._on_volume)
         self._volume_futures: list[Future[Volume]] = []
@@ -101,6 +103,8 @@ class OctService:
     async def run(self, state: SharedState) -> None:
         """The engine's own threads do the work; this task watches them for failures."""
         h = state.device(self.name)
+        while self._ready is not None and not self._ready():
+            await asyncio.sleep(0.01)
         self.engine.start()
         if self._live_on_start:
             self.engine.live()

@@ -90,6 +90,11 @@ class GeometryRecorder:
         self._samples: deque[BeamGeometry] = deque(maxlen=history)
         self._lock = threading.Lock()
 
+    @property
+    def empty(self) -> bool:
+        with self._lock:
+            return not self._samples
+
     def record(self, sample: BeamGeometry) -> None:
         with self._lock:
             if self._samples and sample.t_s < self._samples[-1].t_s:
