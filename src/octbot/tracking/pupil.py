@@ -48,7 +48,8 @@ class PupilParams:
     min_fill: float = 0.3  # component area / box area (a disc fills 0.79; glints punch holes)
     min_diameter_mm: float = 1.0  # physiologic pupils: ≈ 2–8 mm
     max_diameter_mm: float = 9.0
-    axial_range_mm: float = 10.0  # depth searched on each side of the focal point
+    axial_range_mm: float = 10.0  # depth reported on each side of the focal point
+    search_margin_mm: float = 8.0  # searched beyond it: the pupil's extent along the epipolar line
     far_mm: float = 10.0
     max_depth_age_s: float = 0.05  # a held offset depth older than this is stale (7 frames)
 
@@ -245,8 +246,13 @@ class PupilTracker:
         if _bad_frame(img, self.offset.intrinsics.shape) is not None or self._ray_centre is None:
             self._depth = None
             return None
-        wd, r = self.focal_distance_mm, self.params.axial_range_mm
+        # The search runs past the depth range by the depth extent of the pupil's own image along
+        # the epipolar line (a 4 mm disc seen 28° off-axis spans ≈ 4 / tan 28° ≈ 7.5 mm of depth),
+        # so a pupil near the end of the range is not cut off by the search's end.
+        wd, r = self.focal_distance_mm, self.params.axial_range_mm + self.params.search_margin_mm
         found = line_search_depth(img, self.inline, self.offset, self._ray_centre, (wd - r, wd + r))
+        if found is not None and abs(found[0] - wd) > self.params.axial_range_mm:
+            found = None  # beyond the tracker's depth range
         self._depth = None if found is None else (t_s, found[0])
         return None if found is None else found[0]
 
