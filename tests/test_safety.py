@@ -141,11 +141,11 @@ def test_supervisor_clamps_and_counts() -> None:
     out = sup.check(0.0, cmd, eye_x_mm=300.0)
     assert np.all(np.abs(out.robot_mm - np.array(CFG.control.recovery_mm)) <= STEP + 1e-12)
     assert out.galvo_mm == (0.0, 0.0)  # a non-finite offset centres the galvos
+    assert out.stage_mm == CFG.safety.stage_max_mm
+    assert sup.interventions >= 3
     out = sup.check(0.004, Command(out.robot_mm, (99.0, -99.0), 75.0), eye_x_mm=300.0)
     r = CFG.safety.galvo_range_mm
     assert out.galvo_mm == (r, -r)  # an out-of-range one is clamped
-    assert out.stage_mm == CFG.safety.stage_max_mm
-    assert sup.interventions >= 3
 
 
 def test_supervisor_keeps_the_standoff_from_the_estimated_eye() -> None:
