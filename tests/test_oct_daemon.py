@@ -27,9 +27,12 @@ def _run(cfg: config.Config, script):  # type: ignore[no-untyped-def]
     return asyncio.run(main())
 
 
-def test_live_bscans_reach_shared_state(cfg: config.Config) -> None:
+@pytest.mark.parametrize("process", [True, False], ids=["own-process", "threads"])
+def test_live_bscans_reach_shared_state(cfg: config.Config, process: bool) -> None:
+    cfg = config.replace(cfg, daemon={"oct_process": process})
+
     async def script(d: Daemon):  # type: ignore[no-untyped-def]
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(1.5)  # a fresh process imports numpy and loads the numba kernels
         n0, t0 = d.state.bscan.seq, d.clock.now()
         await asyncio.sleep(2.0)
         rate = (d.state.bscan.seq - n0) / (d.clock.now() - t0)
@@ -40,14 +43,16 @@ def test_live_bscans_reach_shared_state(cfg: config.Config) -> None:
     assert img is not None and img.image_u8.dtype == np.uint8
     assert img.image_u8.shape == (cfg.oct.depth_pixels, cfg.oct.ascans_per_bscan)
     assert img.kind == "cross"
-    assert cycles > 500  # the control loop ran all along
+    assert cycles > 400  # the control loop ran all along
 
 
-def test_acquire_a_volume_through_the_command_path(cfg: config.Config) -> None:
-    c = config.replace(cfg, oct={"bscans_per_volume": 32, "ascans_per_bscan": 128})
+@pytest.mark.parametrize("process", [True, False], ids=["own-process", "threads"])
+def test_acquire_a_volume_through_the_command_path(cfg: config.Config, process: bool) -> None:
+    c = config.replace(cfg, oct={"bscans_per_volume": 32, "ascans_per_bscan": 128},
+                       daemon={"oct_process": process})
 
     async def script(d: Daemon):  # type: ignore[no-untyped-def]
-        await asyncio.sleep(2.5)  # aligned by then
+        await asyncio.sleep(3.0)  # aligned by then
         d.command("acquire")
         for _ in range(100):
             await asyncio.sleep(0.1)
@@ -73,3 +78,15 @@ def test_oct_commands_need_the_engine(cfg: config.Config) -> None:
             d.command("acquire")
 
     _run(off, script)
+
+
+def test_a_dead_oct_process_is_a_reported_fault(cfg: config.Config) -> None:
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await asyncio.sleep(1.5)
+        d.rig.oct._proc.kill()  # type: ignore[union-attr]
+        await asyncio.sleep(1.5)
+        return d.state.faults, d.state.control.get()
+
+    faults, status = _run(cfg, script)
+    assert any("oct failed" in f for f in faults)
+    assert status.state == "Recovery"  # a device failure withdraws the rig

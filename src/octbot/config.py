@@ -432,6 +432,7 @@ class DaemonConfig:
     status_period_s: float = _f(gt=0)
     oct: bool
     oct_live: bool
+    oct_process: bool
     host: str
     port: int = _f(ge=1, le=65535)
 

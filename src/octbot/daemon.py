@@ -76,17 +76,28 @@ def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
         SimRobot(world, clock), SimGalvo(world, clock), SimRefArm(world, clock), sensors, world
     )
     if cfg.daemon.oct and not clock.virtual:
-        # The engine's threads pace themselves on the real clock; in virtual time (experiments,
-        # tests) the experiments synthesise their volumes from the recorded run instead.
-        from octbot.oct.service import OctService
-        from octbot.sim.digitizer import GeometryFeed, GeometryRecorder, RigOptics, SimDigitizer
+        # The engine paces itself on the real clock; in virtual time (experiments, tests) the
+        # experiments synthesise their volumes from the recorded run instead.
+        from octbot.sim.digitizer import GeometryFeed
 
-        recorder = GeometryRecorder()
-        digitizer = SimDigitizer(cfg.oct, recorder, RigOptics.from_config(cfg), seed=cfg.sim.seed)
-        rig.helpers.append(GeometryFeed(world, clock, recorder))  # type: ignore[arg-type]
-        rig.oct = OctService(
-            cfg.oct, digitizer, state, live=cfg.daemon.oct_live, ready=lambda: not recorder.empty
-        )
+        if cfg.daemon.oct_process:
+            from octbot.oct.process import OctProcess
+
+            proc = OctProcess(cfg, state, live=cfg.daemon.oct_live)
+            rig.helpers.append(GeometryFeed(world, clock, proc.feed))  # type: ignore[arg-type]
+            rig.oct = proc  # type: ignore[assignment]
+        else:
+            from octbot.oct.service import OctService
+            from octbot.sim.digitizer import GeometryRecorder, RigOptics, SimDigitizer
+
+            recorder = GeometryRecorder()
+            digitizer = SimDigitizer(cfg.oct, recorder, RigOptics.from_config(cfg),
+                                     seed=cfg.sim.seed)
+            rig.helpers.append(GeometryFeed(world, clock, recorder.record))  # type: ignore[arg-type]
+            rig.oct = OctService(
+                cfg.oct, digitizer, state, live=cfg.daemon.oct_live,
+                ready=lambda: not recorder.empty,
+            )
     return rig
 
 

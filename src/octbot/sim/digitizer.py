@@ -217,16 +217,17 @@ class SimDigitizer:
 
 
 class GeometryFeed(SimDevice):
-    """Records the simulated world's beam geometry on the loop's thread (the plants are not
-    thread-safe) at the EGM rate, for the digitizer's thread to interpolate."""
+    """Samples the simulated world's beam geometry on the loop's thread (the plants are not
+    thread-safe) at the EGM rate and hands it to `sink`: a `GeometryRecorder` for the digitizer's
+    thread, or the pipe to the OCT process."""
 
     name = "oct_geometry"
 
-    def __init__(self, world, clock, recorder: GeometryRecorder) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, world, clock, sink: Callable[[BeamGeometry], None]) -> None:  # type: ignore[no-untyped-def]
         super().__init__(world, clock)
-        self.recorder = recorder
+        self.sink = sink
 
     async def run(self, state) -> None:  # type: ignore[no-untyped-def]
         state.device(self.name).link = "up"
         async for t in self._periodic(self.world.cfg.sim.robot.rate_hz):
-            self.recorder.record(world_geometry(self.world, t))
+            self.sink(world_geometry(self.world, t))

@@ -1,0 +1,210 @@
+"""The simulated OCT engine in a process of its own (`daemon.oct_process`).
+
+Synthesis and processing hold the GIL for stretches of Python between their numpy/numba calls; in
+the daemon's process every such stretch can delay the 4 ms loop's wake-up by up to the interpreter's
+switch interval. In a child process they cannot: the two meet only through two pipes.
+
+- parent → child: the beam geometry (recorded on the loop's thread at the EGM rate, a small tuple
+  each) and the operator's commands (live on/off, acquire a volume, stop);
+- child → parent: each processed B-scan (uint8 image + metadata), each volume's MIP, middle B-scan
+  and image metrics, and the engine's counters twice a second.
+
+A receiver thread in the parent takes them off the pipe and hops them onto the loop with one
+`call_soon_threadsafe` each, so SharedState is written only from the loop's thread, as with
+`OctService`. Both processes read the same CLOCK_MONOTONIC, so timestamps agree.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import multiprocessing as mp
+import threading
+import time
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from octbot.config import Config
+from octbot.state import BScanImage, SharedState, VolumeImages
+
+log = logging.getLogger("octbot.oct")
+
+
+# ------------------------------------------------------------------------------------ the child
+def _child(cfg: Config, seed: int, geom: Connection, out: Connection) -> None:
+    from octbot.oct import scan as scan_patterns
+    from octbot.oct.engine import BScan, OctEngine
+    from octbot.oct.metrics import volume_metrics
+    from octbot.oct.volume import Volume
+    from octbot.sim.digitizer import GeometryRecorder, RigOptics, SimDigitizer
+
+    oc = cfg.oct
+    send_lock = threading.Lock()
+
+    def send(msg: tuple[Any, ...]) -> None:
+        with send_lock, contextlib.suppress(BrokenPipeError, OSError):
+            out.send(msg)
+
+    def on_bscan(b: BScan) -> None:
+        send(("bscan", b.t_s, b.pattern, b.index, np.ascontiguousarray(b.image.T)))
+
+    def on_volume(v: Volume) -> None:
+        m = volume_metrics(v.data, v.mip, oc, v.pixel_mm, v.extent_mm)
+        mid = v.data.shape[0] // 2
+        metrics = {
+            "apex_found": float(m.apex.found),
+            "apex_depth_mm": m.apex.depth_mm,
+            "apex_y_mm": m.apex.lateral_mm[0],
+            "apex_z_mm": m.apex.lateral_mm[1],
+            "pupil_found": float(m.pupil.found),
+            "pupil_y_mm": m.pupil.centre_mm[0],
+            "pupil_z_mm": m.pupil.centre_mm[1],
+            "pupil_diameter_mm": m.pupil.diameter_mm,
+            "brightness_u8": m.brightness_u8,
+            "missing_bscans": float(v.missing),
+        }
+        send(("volume", v.t_start_s, v.mip, np.ascontiguousarray(v.data[mid].T), v.extent_mm,
+              metrics))
+
+    recorder = GeometryRecorder()
+    digitizer = SimDigitizer(oc, recorder, RigOptics.from_config(cfg), seed=seed)
+    engine = OctEngine(oc, digitizer, on_bscan=on_bscan, on_volume=on_volume)
+    started = False
+    last_stats = 0.0
+    try:
+        while True:
+            msg = geom.recv() if geom.poll(0.5) else ("tick",)
+            kind = msg[0]
+            if kind == "geometry":
+                recorder.record(msg[1])
+                if not started:
+                    engine.start()
+                    started = True
+            elif kind == "live":
+                if msg[1]:
+                    engine.live()
+                else:
+                    engine.pause()
+            elif kind == "acquire":
+                engine.acquire_volume(scan_patterns.raster(oc))
+            elif kind == "stop":
+                break
+            now = time.monotonic()
+            if now - last_stats >= 0.5:
+                last_stats = now
+                send(("stats", engine.stats(), engine.last_error))
+    except (EOFError, OSError, KeyboardInterrupt):
+        pass  # the parent went away
+    finally:
+        engine.stop()
+
+
+# ----------------------------------------------------------------------------------- the parent
+class OctProcess:
+    """The daemon's side: a Device-like object (connect/run/close) with the OCT commands."""
+
+    name = "oct"
+
+    def __init__(self, cfg: Config, state: SharedState, *, live: bool = True) -> None:
+        self.cfg = cfg
+        self.state = state
+        self._live_on_start = live
+        ctx = mp.get_context("spawn")  # a clean interpreter: no inherited threads or locks
+        self._geom_parent, geom_child = ctx.Pipe()
+        out_child, self._out_parent = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_child, args=(cfg, cfg.sim.seed, geom_child, out_child),
+            name="octbot-oct", daemon=True,
+        )
+        self._child_ends = (geom_child, out_child)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stats: dict[str, float] = {}
+        self.last_error: str | None = None
+        self._receiver: threading.Thread | None = None
+        self._send_lock = threading.Lock()
+
+    # --------------------------------------------------------------------------- lifecycle
+    async def connect(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._proc.start()
+        for end in self._child_ends:
+            end.close()  # the child holds its own copies
+        self._receiver = threading.Thread(target=self._receive, name="oct-receiver", daemon=True)
+        self._receiver.start()
+        if self._live_on_start:
+            self._send(("live", True))
+
+    async def close(self) -> None:
+        self._send(("stop",))
+        await asyncio.to_thread(self._proc.join, 5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+        with contextlib.suppress(OSError):
+            self._geom_parent.close()
+
+    async def run(self, state: SharedState) -> None:
+        """Watch the child: its death is a device failure (the daemon reports it)."""
+        h = state.device(self.name)
+        h.link = "up"
+        while True:
+            await asyncio.sleep(0.5)
+            if not self._proc.is_alive():
+                raise RuntimeError(f"the OCT process exited (code {self._proc.exitcode})")
+            if self.last_error:
+                h.last_error = self.last_error
+                h.errors = int(self._stats.get("errors", 0))
+
+    # ------------------------------------------------------------------------ geometry feed
+    def feed(self, geometry: object) -> None:
+        """One `BeamGeometry` sample for the child's digitizer (a small pickle, ~30 µs)."""
+        self._send(("geometry", geometry))
+
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        with self._send_lock, contextlib.suppress(BrokenPipeError, OSError):
+            self._geom_parent.send(msg)
+
+    # ----------------------------------------------------------------------------- receive
+    def _receive(self) -> None:
+        while True:
+            try:
+                msg = self._out_parent.recv()
+            except (EOFError, OSError):
+                return
+            loop = self._loop
+            if loop is None or loop.is_closed():
+                return
+            kind = msg[0]
+            if kind == "bscan":
+                _, t, pattern, index, image = msg
+                oc = self.cfg.oct
+                width = oc.scan_width_mm if pattern == "raster" else oc.cross_length_mm
+                img = BScanImage(t, pattern, index, image, width, oc.depth_window_mm,
+                                 (oc.display_min_db, oc.display_max_db))
+                loop.call_soon_threadsafe(self._publish_bscan, img)
+            elif kind == "volume":
+                _, t, mip, middle, extent, metrics = msg
+                vol = VolumeImages(t, mip, middle, extent[0], extent[1],
+                                   self.cfg.oct.depth_window_mm, metrics)
+                loop.call_soon_threadsafe(self.state.volume.put, vol, loop.time())
+            elif kind == "stats":
+                self._stats, self.last_error = msg[1], msg[2]
+
+    def _publish_bscan(self, img: BScanImage) -> None:
+        assert self._loop is not None
+        self.state.bscan.put(img, self._loop.time())
+        h = self.state.device(self.name)
+        h.samples += 1
+        h.last_t_s = img.t_s
+
+    # ---------------------------------------------------------------------------- commands
+    def live(self, on: bool) -> None:
+        self._send(("live", bool(on)))
+
+    def acquire_volume(self) -> None:
+        self._send(("acquire",))
+
+    def stats(self) -> dict[str, float]:
+        return dict(self._stats)
