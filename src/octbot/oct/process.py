@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from octbot.config import Config
-from octbot.state import BScanImage, SharedState, VolumeImages
+from octbot.state import BScanImage, SharedState
 
 log = logging.getLogger("octbot.oct")
 
@@ -37,7 +37,7 @@ log = logging.getLogger("octbot.oct")
 def _child(cfg: Config, seed: int, geom: Connection, out: Connection) -> None:
     from octbot.oct import scan as scan_patterns
     from octbot.oct.engine import BScan, OctEngine
-    from octbot.oct.metrics import volume_metrics
+    from octbot.oct.service import volume_images
     from octbot.oct.volume import Volume
     from octbot.sim.digitizer import GeometryRecorder, RigOptics, SimDigitizer
 
@@ -52,22 +52,7 @@ def _child(cfg: Config, seed: int, geom: Connection, out: Connection) -> None:
         send(("bscan", b.t_s, b.pattern, b.index, np.ascontiguousarray(b.image.T)))
 
     def on_volume(v: Volume) -> None:
-        m = volume_metrics(v.data, v.mip, oc, v.pixel_mm, v.extent_mm)
-        mid = v.data.shape[0] // 2
-        metrics = {
-            "apex_found": float(m.apex.found),
-            "apex_depth_mm": m.apex.depth_mm,
-            "apex_y_mm": m.apex.lateral_mm[0],
-            "apex_z_mm": m.apex.lateral_mm[1],
-            "pupil_found": float(m.pupil.found),
-            "pupil_y_mm": m.pupil.centre_mm[0],
-            "pupil_z_mm": m.pupil.centre_mm[1],
-            "pupil_diameter_mm": m.pupil.diameter_mm,
-            "brightness_u8": m.brightness_u8,
-            "missing_bscans": float(v.missing),
-        }
-        send(("volume", v.t_start_s, v.mip, np.ascontiguousarray(v.data[mid].T), v.extent_mm,
-              metrics))
+        send(("volume", volume_images(v, oc)))
 
     recorder = GeometryRecorder()
     digitizer = SimDigitizer(oc, recorder, RigOptics.from_config(cfg), seed=seed)
@@ -185,10 +170,7 @@ class OctProcess:
                                  (oc.display_min_db, oc.display_max_db))
                 loop.call_soon_threadsafe(self._publish_bscan, img)
             elif kind == "volume":
-                _, t, mip, middle, extent, metrics = msg
-                vol = VolumeImages(t, mip, middle, extent[0], extent[1],
-                                   self.cfg.oct.depth_window_mm, metrics)
-                loop.call_soon_threadsafe(self.state.volume.put, vol, loop.time())
+                loop.call_soon_threadsafe(self.state.volume.put, msg[1], loop.time())
             elif kind == "stats":
                 self._stats, self.last_error = msg[1], msg[2]
 

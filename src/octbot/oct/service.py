@@ -24,6 +24,33 @@ from octbot.state import BScanImage, SharedState, VolumeImages
 log = logging.getLogger("octbot.oct")
 
 
+def volume_images(v: Volume, cfg: OctConfig) -> VolumeImages:
+    """What the daemon keeps of a volume: its MIP, middle B-scan (depth × lateral) and the image
+    metrics, computed from the volume alone (on the engine's worker thread)."""
+    m = volume_metrics(v.data, v.mip, cfg, v.pixel_mm, v.extent_mm)
+    mid = v.data.shape[0] // 2
+    return VolumeImages(
+        t_s=v.t_start_s,
+        mip_u8=v.mip,
+        middle_bscan_u8=np.ascontiguousarray(v.data[mid].T),
+        width_mm=v.extent_mm[0],
+        height_mm=v.extent_mm[1],
+        depth_mm=cfg.depth_window_mm,
+        metrics={
+            "apex_found": float(m.apex.found),
+            "apex_depth_mm": m.apex.depth_mm,
+            "apex_y_mm": m.apex.lateral_mm[0],
+            "apex_z_mm": m.apex.lateral_mm[1],
+            "pupil_found": float(m.pupil.found),
+            "pupil_y_mm": m.pupil.centre_mm[0],
+            "pupil_z_mm": m.pupil.centre_mm[1],
+            "pupil_diameter_mm": m.pupil.diameter_mm,
+            "brightness_u8": m.brightness_u8,
+            "missing_bscans": float(v.missing),
+        },
+    )
+
+
 class OctService:
     name = "oct"
 
@@ -52,29 +79,7 @@ class OctService:
         self._hop(self._publish_bscan, img)
 
     def _on_volume(self, v: Volume) -> None:
-        m = volume_metrics(v.data, v.mip, self.cfg, v.pixel_mm, v.extent_mm)
-        mid = v.data.shape[0] // 2
-        images = VolumeImages(
-            t_s=v.t_start_s,
-            mip_u8=v.mip,
-            middle_bscan_u8=np.ascontiguousarray(v.data[mid].T),
-            width_mm=v.extent_mm[0],
-            height_mm=v.extent_mm[1],
-            depth_mm=self.cfg.depth_window_mm,
-            metrics={
-                "apex_found": float(m.apex.found),
-                "apex_depth_mm": m.apex.depth_mm,
-                "apex_y_mm": m.apex.lateral_mm[0],
-                "apex_z_mm": m.apex.lateral_mm[1],
-                "pupil_found": float(m.pupil.found),
-                "pupil_y_mm": m.pupil.centre_mm[0],
-                "pupil_z_mm": m.pupil.centre_mm[1],
-                "pupil_diameter_mm": m.pupil.diameter_mm,
-                "brightness_u8": m.brightness_u8,
-                "missing_bscans": float(v.missing),
-            },
-        )
-        self._hop(self._publish_volume, images)
+        self._hop(self._publish_volume, volume_images(v, self.cfg))
 
     def _hop(self, fn, arg) -> None:  # type: ignore[no-untyped-def]
         loop = self._loop
