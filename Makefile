@@ -18,8 +18,9 @@ $(STAMP): pyproject.toml
 SYSDEPS := $(VENV)/.sysdeps
 $(SYSDEPS): $(STAMP)
 	command -v chromium >/dev/null 2>&1 || { apt-get update -qq && \
-		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; }
-	touch $(SYSDEPS)
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; } || \
+		echo "WARNING: Debian's chromium could not be installed: the browser tests will be skipped"
+	command -v chromium >/dev/null 2>&1 && touch $(SYSDEPS) || true
 
 serve: $(STAMP)
 	$(BIN)/octbot serve $(ARGS)
