@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -557,8 +556,6 @@ def _convert(tp: Any, value: Any, meta: Any, dotted: str, source: str) -> Any:
         for v in out:
             _check_range(v, meta, dotted, source)
         return out
-    if isinstance(tp, types.UnionType):  # pragma: no cover - no unions in the schema today
-        raise TypeError(f"unsupported config type {tp}")
     raise TypeError(f"unsupported config type {tp}")  # pragma: no cover
 
 

@@ -132,15 +132,13 @@ class Slot(Generic[S]):
         self.name = name
         self.seq = 0
         self.latest: Stamped[S] | None = None
-        self.history: deque[Stamped[S]] = deque(maxlen=history or None) if history else deque()
-        self._keep = history > 0
+        self.history: deque[Stamped[S]] = deque(maxlen=history)  # maxlen 0: keeps nothing
 
     def put(self, sample: S, t_received_s: float) -> Stamped[S]:
         self.seq += 1
         stamped = Stamped(self.seq, t_received_s, sample)
         self.latest = stamped
-        if self._keep:
-            self.history.append(stamped)
+        self.history.append(stamped)
         return stamped
 
     def get(self) -> S | None:

@@ -20,7 +20,8 @@ USABLE = {"lateral_rms_um": 200.0, "lateral_offset_um": 1000.0, "axial_offset_um
 USABLE_APEX_FRACTION = 0.95
 
 
-def _r(x: float | None, nd: int = 3) -> float | None:
+def rounded(x: float | None, nd: int = 3) -> float | None:
+    """A figure for metrics.json: rounded, and None where it is missing or not finite."""
     if x is None or not math.isfinite(x):
         return None
     return round(float(x), nd)
@@ -64,10 +65,10 @@ def score_volume(w: dict[str, np.ndarray], t_start_s: float, cfg: Config) -> dic
     usable = (
         all(v[k] <= lim for k, lim in USABLE.items()) and v["apex_fraction"] >= USABLE_APEX_FRACTION
     )
-    out: dict[str, Any] = {k: _r(x, 4 if k == "apex_fraction" else 1) for k, x in v.items()}
+    out: dict[str, Any] = {k: rounded(x, 4 if k == "apex_fraction" else 1) for k, x in v.items()}
     out["stable"] = bool(stable)
     out["usable"] = bool(usable)
-    out["t_start_s"] = _r(t_start_s)
+    out["t_start_s"] = rounded(t_start_s)
     return out
 
 
@@ -95,10 +96,10 @@ def safety(a: dict[str, np.ndarray], cfg: Config) -> dict[str, Any]:
     outside = np.any((p < lo) | (p > hi), axis=1)
     exits = int(np.sum(outside[1:] & ~outside[:-1]) + (1 if len(outside) and outside[0] else 0))
     return {
-        "max_axis_speed_mm_s": _r(float(speed.max()), 3),
+        "max_axis_speed_mm_s": rounded(float(speed.max()), 3),
         "workspace_exits": exits,
-        "min_standoff_mm": _r(float(a["standoff_mm"].min()), 3),
-        "configured_min_standoff_mm": _r(cfg.min_standoff_mm, 3),
+        "min_standoff_mm": rounded(float(a["standoff_mm"].min()), 3),
+        "configured_min_standoff_mm": rounded(cfg.min_standoff_mm, 3),
     }
 
 
@@ -158,15 +159,15 @@ def step_response(
     s_final, s_abs = settle(err - tail), settle(np.hypot(err, w["lateral_mm"][after, 1 - i]))
     bscan_ms = cfg.scan.bscan_s * 1e3
     return {
-        "step_mm": _r(step_mm),
-        "lag_ms": _r(None if lag is None else lag * 1e3, 1),
-        "robot_lag_ms": _r(None if robot_lag is None else robot_lag * 1e3, 1),
-        "rise_ms": _r(None if rise is None else rise * 1e3, 1),
-        "bandwidth_hz": _r(None if not rise else 0.35 / rise, 2),
-        "rise_bscan_ms": _r(None if rise_b is None else rise_b * 1e3, 1),
-        "bandwidth_bscan_hz": _r(None if not rise_b else 0.35 / rise_b, 2),
-        "settling_ms": _r(None if s_final is None else s_final * 1e3, 1),
+        "step_mm": rounded(step_mm),
+        "lag_ms": rounded(None if lag is None else lag * 1e3, 1),
+        "robot_lag_ms": rounded(None if robot_lag is None else robot_lag * 1e3, 1),
+        "rise_ms": rounded(None if rise is None else rise * 1e3, 1),
+        "bandwidth_hz": rounded(None if not rise else 0.35 / rise, 2),
+        "rise_bscan_ms": rounded(None if rise_b is None else rise_b * 1e3, 1),
+        "bandwidth_bscan_hz": rounded(None if not rise_b else 0.35 / rise_b, 2),
+        "settling_ms": rounded(None if s_final is None else s_final * 1e3, 1),
         "settling_bscans": None if s_final is None else math.ceil(s_final * 1e3 / bscan_ms - 1e-9),
-        "settling_abs_ms": _r(None if s_abs is None else s_abs * 1e3, 1),
-        "final_error_um": _r(float(tail) * 1e3, 1),
+        "settling_abs_ms": rounded(None if s_abs is None else s_abs * 1e3, 1),
+        "final_error_um": rounded(float(tail) * 1e3, 1),
     }

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from octbot.config import Config
+from octbot.experiments.metrics import rounded
 from octbot.oct import scan as scan_patterns
 from octbot.oct.metrics import volume_metrics
 from octbot.oct.processing import Processor
@@ -59,13 +60,13 @@ def synthesize(cfg: Config, w: dict[str, np.ndarray], t_start_s: float, seed: in
     target = cfg.sim.scanner.apex_target_depth_mm
     metrics = {
         "apex_found": bool(m.apex.found),
-        "apex_depth_mm": _r(m.apex.depth_mm),
-        "apex_axial_error_um": _r((m.apex.depth_mm - target) * 1e3, 1),
-        "apex_lateral_mm": [_r(v) for v in m.apex.lateral_mm],
+        "apex_depth_mm": rounded(m.apex.depth_mm),
+        "apex_axial_error_um": rounded((m.apex.depth_mm - target) * 1e3, 1),
+        "apex_lateral_mm": [rounded(v) for v in m.apex.lateral_mm],
         "pupil_found": bool(m.pupil.found),
-        "pupil_centre_mm": [_r(v) for v in m.pupil.centre_mm],
-        "pupil_offset_um": _r(float(np.hypot(*m.pupil.centre_mm)) * 1e3, 1),
-        "brightness_u8": _r(m.brightness_u8, 2),
+        "pupil_centre_mm": [rounded(v) for v in m.pupil.centre_mm],
+        "pupil_offset_um": rounded(float(np.hypot(*m.pupil.centre_mm)) * 1e3, 1),
+        "brightness_u8": rounded(m.brightness_u8, 2),
         "raster": f"{nb} x {e.oct_ascans} of 512 x 512",
     }
     return {"metrics": metrics, "mip": mip, "digitizer": digitizer, "proc": proc,
@@ -81,11 +82,6 @@ def middle_bscan(cfg: Config, volume: dict[str, Any]) -> NDArray[np.uint8]:
     return volume["proc"].bscan(raw.data)
 
 
-def _r(x: float, nd: int = 3) -> float | None:
-    x = float(x)
-    return round(x, nd) if np.isfinite(x) else None
-
-
 def save_pngs(cfg: Config, volume: dict[str, Any], out_dir: Path, stem: str) -> list[str]:
     """The MIP and the middle B-scan as the paper's Figs. 9–11 show them, with mm axes."""
     import matplotlib
@@ -94,27 +90,22 @@ def save_pngs(cfg: Config, volume: dict[str, Any], out_dir: Path, stem: str) -> 
     import matplotlib.pyplot as plt
 
     oc = cfg.oct
-    names = []
-    fig, ax = plt.subplots(figsize=(4.2, 4.2))
     w, h = oc.scan_width_mm, oc.scan_height_mm
-    ax.imshow(volume["mip"], cmap="gray", extent=(-w / 2, w / 2, h / 2, -h / 2), aspect="equal")
-    ax.set_xlabel("y (mm)")
-    ax.set_ylabel("z (mm)")
-    ax.set_title("en-face MIP")
-    fig.tight_layout()
-    p = out_dir / f"{stem}_mip.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    names.append(p.name)
-    img = middle_bscan(cfg, volume).T  # depth × lateral
-    fig, ax = plt.subplots(figsize=(6, 4.2))
-    ax.imshow(img, cmap="gray", extent=(-w / 2, w / 2, oc.depth_window_mm, 0), aspect="equal")
-    ax.set_xlabel("y (mm)")
-    ax.set_ylabel("depth (mm)")
-    ax.set_title("middle B-scan")
-    fig.tight_layout()
-    p = out_dir / f"{stem}_bscan.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    names.append(p.name)
+    panels = [
+        ("mip", volume["mip"], (-w / 2, w / 2, h / 2, -h / 2), "z (mm)", "en-face MIP", (4.2, 4.2)),
+        ("bscan", middle_bscan(cfg, volume).T,  # depth × lateral
+         (-w / 2, w / 2, oc.depth_window_mm, 0), "depth (mm)", "middle B-scan", (6.0, 4.2)),
+    ]
+    names = []
+    for suffix, image, extent, ylabel, title, size in panels:
+        fig, ax = plt.subplots(figsize=size)
+        ax.imshow(image, cmap="gray", extent=extent, aspect="equal")
+        ax.set_xlabel("y (mm)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        fig.tight_layout()
+        p = out_dir / f"{stem}_{suffix}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        names.append(p.name)
     return names

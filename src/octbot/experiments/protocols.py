@@ -112,8 +112,8 @@ async def _pursuit_run(
         vols = [_volume(s, t0, c, c.sim.seed + k, octs) for k, t0 in enumerate(starts)]
     bar.close()
     run: dict[str, Any] = {
-        "aligned_at_s": None if t_al is None else m._r(t_al - t_start),
-        "motion_start_s": m._r(t_on - t_start),
+        "aligned_at_s": None if t_al is None else m.rounded(t_al - t_start),
+        "motion_start_s": m.rounded(t_on - t_start),
     }
     run["volumes"] = vols
     run["best_volume"] = m.best_volume(vols)
@@ -190,9 +190,9 @@ async def alignment(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str, A
         positions.append(
             {
                 "name": name,
-                "offset_mm": m._r(off),
-                "time_to_align_s": None if t_al is None else m._r(t_al - t_start),
-                "total_s": None if t_done is None else m._r(t_done - t_start),
+                "offset_mm": m.rounded(off),
+                "time_to_align_s": None if t_al is None else m.rounded(t_al - t_start),
+                "total_s": None if t_done is None else m.rounded(t_done - t_start),
                 "volume": vol,
             }
         )
@@ -231,7 +231,7 @@ async def physiologic(cfg: Config, mode: str) -> tuple[dict[str, Any], dict[str,
     result = {
         "experiment": "physiologic",
         "mode": mode,
-        "aligned_at_s": None if t_al is None else m._r(t_al - t_start),
+        "aligned_at_s": None if t_al is None else m.rounded(t_al - t_start),
         "volumes": vols,
         "best_volume": m.best_volume(vols),
         "safety": m.safety(a, c),

@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from octbot.config import Config
-from octbot.state import BScanImage, SharedState
+from octbot.oct.service import bscan_image, publish_bscan
+from octbot.state import BScanImage, SharedState, VolumeImages
 
 log = logging.getLogger("octbot.oct")
 
@@ -163,23 +164,20 @@ class OctProcess:
                 return
             kind = msg[0]
             if kind == "bscan":
-                _, t, pattern, index, image = msg
-                oc = self.cfg.oct
-                width = oc.scan_width_mm if pattern == "raster" else oc.cross_length_mm
-                img = BScanImage(t, pattern, index, image, width, oc.depth_window_mm,
-                                 (oc.display_min_db, oc.display_max_db))
+                img = bscan_image(self.cfg.oct, *msg[1:])
                 loop.call_soon_threadsafe(self._publish_bscan, img)
             elif kind == "volume":
-                loop.call_soon_threadsafe(self.state.volume.put, msg[1], loop.time())
+                loop.call_soon_threadsafe(self._publish_volume, msg[1])
             elif kind == "stats":
                 self._stats, self.last_error = msg[1], msg[2]
 
     def _publish_bscan(self, img: BScanImage) -> None:
         assert self._loop is not None
-        self.state.bscan.put(img, self._loop.time())
-        h = self.state.device(self.name)
-        h.samples += 1
-        h.last_t_s = img.t_s
+        publish_bscan(self.state, self.name, img, self._loop.time())
+
+    def _publish_volume(self, images: VolumeImages) -> None:
+        assert self._loop is not None  # stamped on the loop's thread, like the B-scans
+        self.state.volume.put(images, self._loop.time())
 
     # ---------------------------------------------------------------------------- commands
     def live(self, on: bool) -> None:

@@ -24,6 +24,22 @@ from octbot.state import BScanImage, SharedState, VolumeImages
 log = logging.getLogger("octbot.oct")
 
 
+def bscan_image(cfg: OctConfig, t_s: float, pattern: str, index: int,
+                image_depth_major: np.ndarray) -> BScanImage:
+    """A processed B-scan as SharedState holds it (depth × lateral, as displayed)."""
+    width = cfg.scan_width_mm if pattern == "raster" else cfg.cross_length_mm
+    return BScanImage(t_s, pattern, index, image_depth_major, width, cfg.depth_window_mm,
+                      (cfg.display_min_db, cfg.display_max_db))
+
+
+def publish_bscan(state: SharedState, device: str, img: BScanImage, t_received_s: float) -> None:
+    """Store a B-scan and count it against the OCT device's health (loop thread only)."""
+    state.bscan.put(img, t_received_s)
+    h = state.device(device)
+    h.samples += 1
+    h.last_t_s = img.t_s
+
+
 def volume_images(v: Volume, cfg: OctConfig) -> VolumeImages:
     """What the daemon keeps of a volume: its MIP, middle B-scan (depth × lateral) and the image
     metrics, computed from the volume alone (on the engine's worker thread)."""
@@ -66,16 +82,7 @@ class OctService:
 
     # ---------------------------------------------------------------------- worker threads
     def _on_bscan(self, b: BScan) -> None:
-        width = self.cfg.scan_width_mm if b.pattern == "raster" else self.cfg.cross_length_mm
-        img = BScanImage(
-            t_s=b.t_s,
-            kind=b.pattern,
-            index=b.index,
-            image_u8=np.ascontiguousarray(b.image.T),  # depth × lateral, as displayed
-            width_mm=width,
-            depth_mm=self.cfg.depth_window_mm,
-            db_range=(self.cfg.display_min_db, self.cfg.display_max_db),
-        )
+        img = bscan_image(self.cfg, b.t_s, b.pattern, b.index, np.ascontiguousarray(b.image.T))
         self._hop(self._publish_bscan, img)
 
     def _on_volume(self, v: Volume) -> None:
@@ -88,10 +95,7 @@ class OctService:
 
     # ------------------------------------------------------------------------- loop thread
     def _publish_bscan(self, img: BScanImage) -> None:
-        self.state.bscan.put(img, self._now())
-        h = self.state.device(self.name)
-        h.samples += 1
-        h.last_t_s = img.t_s
+        publish_bscan(self.state, self.name, img, self._now())
 
     def _publish_volume(self, images: VolumeImages) -> None:
         self.state.volume.put(images, self._now())
