@@ -870,10 +870,66 @@ class DaqmxGalvoBackend:
 
 
 @dataclass(frozen=True)
+class RealSenseBackend:
+    """The two D415 eye cameras over librealsense (hw/realsense.py): 848 × 480 IR + depth
+    (SPEC §1), each camera by its serial number, or a recorded `.db3` played back in its place."""
+
+    kind: Literal["realsense"]
+    serial_left: str  # the camera that watches the left eye ("" only with playback_left)
+    serial_right: str
+    # D415 depth/IR modes at 848 × 480: 6, 15, 30, 60, 90 fps (Intel D400 datasheet)
+    fps: int = _f(ge=6, le=90)
+    # IR exposure; 0 = the camera's auto-exposure
+    exposure_us: float = _f(ge=0, le=165_000)
+    emitter_enabled: bool  # the IR projector (texture for the stereo matcher)
+    # RS2_OPTION_INTER_CAM_SYNC_MODE: 0 free-running, 1 master, 2 slave (Intel's multi-camera
+    # white paper); the rig: one master, one slave on the sync cable
+    sync_mode_left: int = _f(ge=0, le=2)
+    sync_mode_right: int = _f(ge=0, le=2)
+    timeout_s: float = _f(gt=0, le=10)  # no frame for this long: the camera is gone
+    playback_left: str  # "" or a .db3 recorded by librealsense, played in the camera's place
+    playback_right: str
+
+
+@dataclass(frozen=True)
+class GenicamBackend:
+    """The inline and offset pupil cameras over GenICam (harvesters + a GenTL producer:
+    Spinnaker's on the rig; hw/genicam.py)."""
+
+    kind: Literal["genicam"]
+    producer: str  # the GenTL producer file (.cti)
+    inline_serial: str  # the FLIR Blackfly S 04S2M through the objective
+    offset_serial: str  # the Blackfly 13E4C beside it
+    pixel_format: str  # GenApi PixelFormat, e.g. "Mono8"
+    inline_exposure_us: float = _f(gt=0)
+    offset_exposure_us: float = _f(gt=0)
+    trigger_source: str  # "" free-running at the configured rates, else e.g. "Line0"
+    timeout_s: float = _f(gt=0, le=10)
+
+
+@dataclass(frozen=True)
+class AlazarBackend:
+    """The AlazarTech digitizer over ATS-SDK (ctypes on libATSApi; hw/alazar.py)."""
+
+    kind: Literal["alazar"]
+    library: str  # the SDK's shared library (libATSApi.so on Linux)
+    system_id: int = _f(ge=1)
+    board_id: int = _f(ge=1)
+    samples_per_record: int = _f(gt=0)
+    records_per_buffer: int = _f(gt=0)
+    buffers: int = _f(ge=2, le=1024)  # the ring of DMA buffers posted to the board
+    input_range_mv: int = _f(gt=0)
+    timeout_s: float = _f(gt=0, le=10)
+
+
+@dataclass(frozen=True)
 class RigConfig:
     robot: SimBackend | EgmRobotBackend
     ref_arm: SimBackend | ZaberStageBackend
     galvo: SimBackend | DaqmxGalvoBackend
+    eye_cameras: SimBackend | RealSenseBackend
+    pupil_cameras: SimBackend | GenicamBackend
+    digitizer: SimBackend | AlazarBackend
 
 
 TOKEN_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_.~")
