@@ -121,8 +121,11 @@ def test_calibrate_cameras_writes_poses_into_a_config(tmp_path: Path) -> None:
         # the simulated cameras are where sim.seed's calibration error put them, and the
         # calibration finds them there
         truth = true_eye_camera(config.load(), side).camera.pose.position_mm
-        pose = getattr(c.sim.eye_camera, side)
+        pose = getattr(c.tracking, f"eye_camera_{side}")  # what the trackers will use
         assert np.linalg.norm(np.array(pose.position_mm) - truth) < 1.0
+        # and the simulated world's cameras stay where they are (writing the calibration used
+        # to move them, and with them the truth the calibration had found)
+        assert getattr(c.sim.eye_camera, side) == getattr(config.load().sim.eye_camera, side)
 
 
 def test_calibrate_oct_recovers_the_simulated_engine_into_a_config(tmp_path: Path) -> None:

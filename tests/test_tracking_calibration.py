@@ -75,8 +75,9 @@ def test_the_tracker_sees_the_world_through_its_calibrated_pose() -> None:
     another seed moves it elsewhere (errors inflated so the effect stands above the tracker's)."""
     from octbot.clock import LoopClock
     from octbot.sim.calibration_sim import true_eye_camera
-    from octbot.sim.image_devices import ImageEyeCamera
+    from octbot.sim.rendered_cameras import RenderedEyeCamera
     from octbot.sim.world import SimWorld
+    from octbot.tracking.camera_tasks import EyeCameraTask, eye_camera_pose
 
     big = {"eye_calibration_position_sd_mm": 2.0, "eye_calibration_rotation_sd_deg": 0.5,
            "depth_disparity_offset_sd_px": 0.0}
@@ -85,7 +86,10 @@ def test_the_tracker_sees_the_world_through_its_calibrated_pose() -> None:
     est = {}
     for seed in (1, 2):
         cfg = config.replace(CFG, sim={"seed": seed, "image": big})
-        cam = ImageEyeCamera(SimWorld(cfg), LoopClock(), "left", 2)
+        c = LoopClock()
+        cam = EyeCameraTask(RenderedEyeCamera(SimWorld(cfg), c, "left", 2),
+                            eye_camera_pose(cfg, "left"), "left", cfg, c)
+        cam.renderer = cam.camera.renderer
         unit = true_eye_camera(cfg, "left")
         assert np.array_equal(cam.renderer.camera.pose.rotation, unit.camera.pose.rotation)
         configured = eye_camera(cfg, "left").pose  # what the tracker knows

@@ -284,7 +284,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                     f"rms_px={cal.rms_px:.3f} views={cal.views}",
                     file=sys.stderr,
                 )
-                lines.append(f"[sim.eye_camera.{side}]")
+                lines.append(f"[tracking.eye_camera_{side}]")
                 lines.append(f"position_mm = {_toml_vec(cal.position_mm)}")
                 lines.append(f"look_at_mm = {_toml_vec(cal.look_at_mm)}")
                 lines.append("")

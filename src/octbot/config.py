@@ -129,6 +129,12 @@ class SafetyConfig:
 
 # -------------------------------------------------------------------------------------- tracking
 @dataclass(frozen=True)
+class EyeCameraPose:
+    position_mm: Vec3
+    look_at_mm: Vec3
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     """What the trackers know of the rig besides the camera calibrations (values, units and
     sources in `[tracking]` of sim.toml). The scanner's body: an axis-aligned box relative to the
@@ -139,6 +145,24 @@ class TrackingConfig:
     scanner_box_min_mm: Vec3
     scanner_box_max_mm: Vec3
     scanner_margin_mm: float = _f(ge=0, le=50)
+    # the wrong-eye guard (tracking/camera_tasks.py): a pupil this far (lateral, mm) from where the
+    # eye trackers put the target eye is another eye
+    pupil_far_mm: float = _f(gt=0, le=60)
+    pupil_axial_range_mm: float = _f(gt=0, le=50)  # depth the pupil tracker reports (± focal plane)
+    # the cameras as calibrated (what the trackers know; `octbot calibrate cameras` writes the eye
+    # cameras' poses): the eye cameras' poses in the robot frame (their intrinsics come with their
+    # frames); the pupil cameras' geometry in the scanner frame (tracking/pupil_geometry.py)
+    eye_camera_left: EyeCameraPose
+    eye_camera_right: EyeCameraPose
+    pupil_inline_size_px: tuple[int, int]  # (width, height) of its images
+    pupil_inline_half_field_y_mm: float = _f(gt=0, le=50)
+    pupil_offset_size_px: tuple[int, int]
+    pupil_offset_position_mm: Vec3
+    pupil_offset_focal_px: float = _f(gt=0)
+    # frame checks (tracking/frame_checks.py), each a "lost" for the frame it finds
+    frozen_after_frames: int = _f(ge=2, le=1000)
+    eye_frame_max_age_s: float = _f(gt=0, le=5)
+    pupil_frame_max_age_s: float = _f(gt=0, le=5)
 
 
 # ------------------------------------------------------------------------------------------- sim
@@ -332,12 +356,6 @@ class ScannerConfig:
     apex_target_depth_mm: float = _f(ge=0)
 
 
-@dataclass(frozen=True)
-class EyeCameraPose:
-    position_mm: Vec3
-    look_at_mm: Vec3
-
-
 # A camera's timing (sim/devices.py): a frame is exposed for `exposure_ms` from its start on the
 # frame clock; its timestamp is the middle of the exposure, as the host maps the camera's clock
 # (off by `clock_offset_ms`, scattered by `clock_jitter_ms` rms); the estimate reaches the host
@@ -487,7 +505,6 @@ class ImageSimConfig:
     # at most 64 (assumed: a 64-fold render per frame is already minutes per simulated second)
     motion_blur_step_px: float = _f(ge=0.05, le=100)
     motion_blur_max_subframes: int = _f(ge=1, le=64)
-    pupil_far_mm: float = _f(ge=0)
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, Literal, TextIO
 
 import numpy as np
 
@@ -82,6 +82,53 @@ class Rig:
                 *extra]
 
 
+def build_cameras(cfg: Config, clock: Clock, sim_world: Callable[[], SimWorld]) -> list[Device]:
+    """The eye cameras and the pupil cameras with their trackers (`[rig.eye_cameras]`,
+    `[rig.pupil_cameras]`). Every camera, real or rendered, is read by the same tracker tasks
+    (tracking/camera_tasks.py); only `sim.sensors = "measurement"` skips the images and gives
+    estimates at the measurement level."""
+    from octbot.tracking.camera_tasks import (
+        EyeCameraTask,
+        PupilCamerasTask,
+        eye_camera_pose,
+        pupil_tracker,
+    )
+
+    sides: tuple[Literal["left"], Literal["right"]] = ("left", "right")
+    sensors: list[Device] = []
+    match cfg.rig.eye_cameras:
+        case SimBackend() if cfg.sim.sensors == "measurement":
+            from octbot.sim.devices import SimEyeCamera
+
+            sensors += [SimEyeCamera(sim_world(), clock, side, rng_index=2 + i)
+                        for i, side in enumerate(sides)]
+        case SimBackend():
+            # rendered D415s; the trackers' processing time is slept in virtual time
+            from octbot.sim.rendered_cameras import RenderedEyeCamera
+
+            proc_s = cfg.sim.eye_camera.processing_ms * 1e-3
+            sensors += [
+                EyeCameraTask(RenderedEyeCamera(sim_world(), clock, side, rng_index=2 + i),
+                              eye_camera_pose(cfg, side), side, cfg, clock,
+                              virtual_processing_s=proc_s)
+                for i, side in enumerate(sides)
+            ]
+    match cfg.rig.pupil_cameras:
+        case SimBackend() if cfg.sim.sensors == "measurement":
+            from octbot.sim.devices import SimPupilCameras
+
+            sensors.append(SimPupilCameras(sim_world(), clock, rng_index=4))
+        case SimBackend():
+            from octbot.sim.rendered_cameras import rendered_pupil_cameras
+
+            _, inline, offset = rendered_pupil_cameras(sim_world(), clock, rng_index=4)
+            sensors.append(PupilCamerasTask(
+                inline, offset, pupil_tracker(cfg), cfg, clock,
+                virtual_processing_s=cfg.sim.pupil_camera.processing_ms * 1e-3,
+            ))
+    return sensors
+
+
 def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
     """The one place where backends are chosen from the config (`[rig]`, one tagged table per
     device). `sim/` is imported only in the branches that build a simulated part: on the
@@ -96,25 +143,7 @@ def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
             world = SimWorld(cfg)
         return world
 
-    # the cameras: the simulated ones until their real drivers arrive (RealSense, GenICam)
-    match cfg.sim.sensors:
-        case "measurement":
-            from octbot.sim.devices import SimEyeCamera, SimPupilCameras
-
-            sensors: list[Device] = [
-                SimEyeCamera(sim_world(), clock, "left", rng_index=2),
-                SimEyeCamera(sim_world(), clock, "right", rng_index=3),
-                SimPupilCameras(sim_world(), clock, rng_index=4),
-            ]
-        case "image":
-            # rendered D415s and pupil cameras with the paper's image trackers behind them
-            from octbot.sim.image_devices import ImageEyeCamera, ImagePupilCameras
-
-            sensors = [
-                ImageEyeCamera(sim_world(), clock, "left", rng_index=2),
-                ImageEyeCamera(sim_world(), clock, "right", rng_index=3),
-                ImagePupilCameras(sim_world(), clock, rng_index=4),
-            ]
+    sensors = build_cameras(cfg, clock, sim_world)
 
     # the protocol twins and their side channels: `first` connect before the drivers (a pty the
     # stage driver opens), `after` once the drivers are up (a port the robot driver bound)

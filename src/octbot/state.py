@@ -167,6 +167,11 @@ class Slot(Generic[S]):
             # indexing a deque from its right end is O(k): only the few new samples are touched
             return [hist[-i] for i in range(n_new, 0, -1)], self.seq
 
+    def recent(self) -> list[Stamped[S]]:
+        """The history, oldest first, as one consistent reading."""
+        with self._lock:
+            return list(self.history)
+
 
 @dataclass
 class DeviceHealth:
@@ -182,11 +187,16 @@ class DeviceHealth:
     # off, RAPID stopped; a stage that rejects its moves): the control loop latches it as a
     # fault, and clear-fault is refused until the driver clears it
     fault: str | None = None
+    # cameras: frames the host never got or the tracker skipped as late (tracking/frame_checks.py)
+    dropped: int = 0
+    late: int = 0
 
 
 @dataclass
 class SharedState:
-    robot: Slot[RobotFeedback] = field(default_factory=lambda: Slot("robot"))
+    # 0.5 s of EGM feedback (250 Hz): the eye trackers place the scanner where the robot was when
+    # their frame was exposed, which is up to [tracking] eye_frame_max_age_s before it arrives
+    robot: Slot[RobotFeedback] = field(default_factory=lambda: Slot("robot", history=125))
     eye_left: Slot[EyeEstimate] = field(default_factory=lambda: Slot("eye_left"))
     eye_right: Slot[EyeEstimate] = field(default_factory=lambda: Slot("eye_right"))
     pupil: Slot[PupilEstimate] = field(default_factory=lambda: Slot("pupil"))

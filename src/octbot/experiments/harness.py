@@ -98,8 +98,9 @@ class RemoteTruth:
 def real_time(cfg: Config) -> bool:
     """Whether a session of `cfg` must run on the real clock: a device is driven by its real
     driver (a protocol twin in another process keeps real time; virtual time cannot reach it)."""
-    return not all(isinstance(b, SimBackend) for b in (cfg.rig.robot, cfg.rig.ref_arm,
-                                                       cfg.rig.galvo))
+    r = cfg.rig
+    backends = (r.robot, r.ref_arm, r.galvo, r.eye_cameras, r.pupil_cameras, r.digitizer)
+    return not all(isinstance(b, SimBackend) for b in backends)
 
 
 class Session:

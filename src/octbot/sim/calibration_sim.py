@@ -22,7 +22,18 @@ from octbot.tracking.calibration import (
 
 
 def eye_camera(cfg: Config, side: str, image_cfg: ImageSimConfig | None = None) -> Camera:
-    """The configured pose of the `side` eye camera with the D415's intrinsics."""
+    """The `side` eye camera as the trackers know it: the calibrated pose (`[tracking]`
+    eye_camera_*, what `octbot calibrate cameras` wrote) with the simulated D415's intrinsics."""
+    image_cfg = image_cfg or cfg.sim.image
+    pose = cfg.tracking.eye_camera_left if side == "left" else cfg.tracking.eye_camera_right
+    k = Intrinsics.from_hfov(image_cfg.eye_width_px, image_cfg.eye_height_px,
+                             cfg.sim.eye_camera.hfov_deg)
+    return Camera(k, Pose.look_at(pose.position_mm, pose.look_at_mm))
+
+
+def placed_eye_camera(cfg: Config, side: str, image_cfg: ImageSimConfig | None = None) -> Camera:
+    """Where the simulated world places the `side` eye camera before the calibration error
+    (`[sim.eye_camera.*]`)."""
     image_cfg = image_cfg or cfg.sim.image
     ec = cfg.sim.eye_camera
     pose = getattr(ec, side)
@@ -54,13 +65,13 @@ def unit_rng(seed: int, side: str) -> np.random.Generator:
 
 def true_eye_camera(cfg: Config, side: str, image_cfg: ImageSimConfig | None = None
                     ) -> EyeCameraUnit:
-    """The `side` eye camera of the simulated world for sim.seed: the configured pose moved by a
+    """The `side` eye camera of the simulated world for sim.seed: its placement moved by a
     calibration error (each axis of the rotation and of the position normal with the configured
     SD, `[sim.image] eye_calibration_*`) and a disparity offset of the depth (SD
     `depth_disparity_offset_sd_px`), drawn from sim.seed: reproducible, and another seed is
     another rig. The rotation is about the camera's centre, in the robot frame."""
     image_cfg = image_cfg or cfg.sim.image
-    nominal = eye_camera(cfg, side, image_cfg)
+    nominal = placed_eye_camera(cfg, side, image_cfg)
     rng = unit_rng(cfg.sim.seed, side)
     rot_rad = rng.normal(size=3) * math.radians(image_cfg.eye_calibration_rotation_sd_deg)
     pos_mm = rng.normal(size=3) * image_cfg.eye_calibration_position_sd_mm
