@@ -909,17 +909,63 @@ class GenicamBackend:
 
 @dataclass(frozen=True)
 class AlazarBackend:
-    """The AlazarTech digitizer over ATS-SDK (ctypes on libATSApi; hw/alazar.py)."""
+    """The AlazarTech digitizer over ATS-SDK (ctypes on libATSApi; hw/alazar.py): an 800 MS/s
+    ATS9360/ATS9373-class card (SPEC §1) sampling the balanced receiver on the Axsun source's
+    k-clock (external clock) at each sweep trigger (external trigger), 100 kHz A-scans, in NPT
+    AutoDMA (one record per sweep, `records_per_buffer` records a DMA buffer, a ring of `buffers`).
+
+    The ATS9360/ATS9373 figures below are as QCoDeS's ATS9360/ATS9373 drivers give them
+    (qcodes.instrument_drivers.AlazarTech): input ±400 mV at 50 Ω only; samples per record a
+    multiple of 128, at least 256; external trigger ranges TTL or ±2.5 V. Constants and call
+    order: AlazarApi.h / AlazarCmd.h of the ATS-SDK (see hw/alazar.py)."""
 
     kind: Literal["alazar"]
-    library: str  # the SDK's shared library (libATSApi.so on Linux)
+    library: str  # the SDK's shared library: "libATSApi.so" (on the loader's path) or a full path
+    # ATS-SDK board system and board: 1, 1 for a lone board (no SyncBoard; ATS-SDK guide,
+    # "Addressing a board")
     system_id: int = _f(ge=1)
     board_id: int = _f(ge=1)
-    samples_per_record: int = _f(gt=0)
+    channel: Literal["A", "B"]  # the input the balanced receiver drives
+    input_range_mv: int = _f(gt=0)  # ± full scale; the ATS9360/ATS9373 have ±400 mV only
+    # k-clock samples per sweep as the card records them (ATS9360/ATS9373: a multiple of 128,
+    # ≥ 256). The engine processes its first `[oct] samples_per_ascan` (2752 on the rig, which is
+    # not a multiple of 128: record 2816 = 22 × 128 and the adapter crops)
+    samples_per_record: int = _f(ge=256, le=65536)
+    # records (A-scans) per DMA buffer; one B-scan period (512 + 128 flyback = 640, SPEC §1) is
+    # 640 × 2816 × 2 B = 3.6 MB, inside the SDK's advice of 1–16 MB a buffer
     records_per_buffer: int = _f(gt=0)
     buffers: int = _f(ge=2, le=1024)  # the ring of DMA buffers posted to the board
-    input_range_mv: int = _f(gt=0)
-    timeout_s: float = _f(gt=0, le=10)
+    # the sweep trigger's input range: ETR_TTL or ETR_2V5 (the ATS9360's two)
+    trigger_range: Literal["TTL", "2V5"]
+    trigger_slope: Literal["positive", "negative"]
+    # AlazarSetTriggerOperation's level code: 0 = −full scale, 128 = 0 V, 255 = +full scale of
+    # the external trigger range (AlazarApi.h)
+    trigger_level_code: int = _f(ge=0, le=255)
+    # sample clocks between the trigger and the record (0 to 9 999 999, a board-specific multiple:
+    # AlazarApi.h, AlazarSetTriggerDelay)
+    trigger_delay_samples: int = _f(ge=0, le=9_999_999)
+    # the sweep rate, which times the records (SPEC §1: 100 kHz); the fastest swept sources
+    # reach a few MHz (assumed)
+    ascan_rate_hz: float = _f(ge=1e3, le=1e7)
+    # AlazarOCTIgnoreBadClock: the k-clock's good and bad parts of each sweep cycle, s; both 0 =
+    # off. Their sum must be shorter than the sweep period; it needs the TTL trigger range
+    ignore_bad_clock_good_s: float = _f(ge=0, le=1e-3)
+    ignore_bad_clock_bad_s: float = _f(ge=0, le=1e-3)
+    timeout_s: float = _f(gt=0, le=10)  # no buffer for this long: no trigger or no k-clock
+
+    def __post_init__(self) -> None:
+        if not self.library:
+            raise ValueError("library must name the ATS-SDK's shared library (libATSApi.so)")
+        good, bad = self.ignore_bad_clock_good_s, self.ignore_bad_clock_bad_s
+        if (good > 0) != (bad > 0):
+            raise ValueError("ignore_bad_clock_good_s and ignore_bad_clock_bad_s: both or neither")
+        if good > 0 and good + bad >= 1.0 / self.ascan_rate_hz:
+            raise ValueError(
+                f"ignore_bad_clock_good_s + ignore_bad_clock_bad_s must be shorter than the sweep "
+                f"period ({1e6 / self.ascan_rate_hz:g} µs)"
+            )
+        if good > 0 and self.trigger_range != "TTL":
+            raise ValueError('ignore_bad_clock needs trigger_range = "TTL" (AlazarApi.h)')
 
 
 @dataclass(frozen=True)
