@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from octbot.config import AlazarBackend
+
 # AlazarError.h (enum RETURN_CODE), the codes this board returns
 SUCCESS = 512
 ERRORS = {
@@ -86,6 +88,30 @@ HEADER: dict[str, tuple[Any, tuple[Any, ...]]] = {
 ATS9360 = 25  # AlazarApi.h, enum BoardTypes
 ADMA_NPT = 0x200  # AlazarApi.h
 HANDLE = 0x7F3A_5C00_1000  # above 2³²: a handle taken back as a C int comes out wrong
+
+
+def backend(**changes: Any) -> AlazarBackend:
+    """A small `[rig.digitizer]` for the fake board: 4 buffers of 64 records × 256 samples."""
+    fields: dict[str, Any] = {
+        "kind": "alazar",
+        "library": "libATSApi.so",
+        "system_id": 1,
+        "board_id": 1,
+        "channel": "A",
+        "input_range_mv": 400,
+        "samples_per_record": 256,
+        "records_per_buffer": 64,
+        "buffers": 4,
+        "trigger_range": "TTL",
+        "trigger_slope": "positive",
+        "trigger_level_code": 150,
+        "trigger_delay_samples": 16,
+        "ascan_rate_hz": 100e3,
+        "ignore_bad_clock_good_s": 0.0,
+        "ignore_bad_clock_bad_s": 0.0,
+        "timeout_s": 0.5,
+    }
+    return AlazarBackend(**{**fields, **changes})
 
 
 class VirtualClock:
