@@ -33,10 +33,10 @@ input_range_mv = 400              # ATS9360/ATS9373: ±400 mV only (50 Ω, DC)
 samples_per_record = 2816         # 22 × 128 ≥ the 2752 processed (SPEC §1): the board's multiple
 records_per_buffer = 640          # one B-scan period: 512 + 128 flyback A-scans (SPEC §1)
 buffers = 16                      # ring: 16 × 6.4 ms ≈ 100 ms of host stall absorbed (assumed)
-trigger_range = "TTL"             # the Axsun sweep trigger as TTL (assumed: its manual says)
+trigger_range = "TTL"             # the Axsun sweep trigger as TTL (assumed; not checked)
 trigger_slope = "positive"
-trigger_level_code = 150          # ≈ +0.2 of full scale above 0 V (assumed; 128 = 0 V)
-trigger_delay_samples = 0
+trigger_level_code = 150          # ≈ +17 % of full scale (assumed; 128 = 0 V, 255 = +full)
+trigger_delay_samples = 0         # records start at the trigger (assumed)
 ascan_rate_hz = 100000.0          # 100 kHz sweep (SPEC §1)
 ignore_bad_clock_good_s = 0.0     # AlazarOCTIgnoreBadClock off (the k-clock's gaps NOT FOUND)
 ignore_bad_clock_bad_s = 0.0
