@@ -20,7 +20,7 @@ import pytest
 
 from octbot import config
 from octbot.camera import Camera, Intrinsics, Pose
-from octbot.clock import PreciseClock
+from octbot.clock import LoopClock, PreciseClock
 from octbot.config import RealSenseBackend
 from octbot.hw import frames
 from octbot.hw.protocols import DeviceFault
@@ -80,6 +80,7 @@ async def live(
     fake_kw: dict[str, Any] | None = None,
     intrinsics: Intrinsics | None = K,
     clock: Any = None,
+    min_delay_s: float | None = None,
     **backend_kw: Any,
 ) -> AsyncIterator[tuple[RealSenseCamera, SoftwareD415]]:
     ctx = rs.context()
@@ -91,6 +92,7 @@ async def live(
         clock or PreciseClock(),
         intrinsics,
         context=ctx,
+        min_delay_s=min_delay_s,
     )
     await cam.connect()
     try:
@@ -311,6 +313,18 @@ async def test_late_frame_is_stamped_with_its_exposure_not_its_arrival() -> None
         assert f.age_s == pytest.approx(0.5 + d, abs=1e-6)
 
 
+async def test_a_loop_clock_stamps_arrival_on_the_loop_thread() -> None:
+    """LoopClock.now() needs the running loop: the driver reads it when the loop takes the pair,
+    not on librealsense's thread. A given min_delay_s is the whole age of an on-time frame."""
+    loop = asyncio.get_running_loop()
+    async with live(clock=LoopClock(), min_delay_s=0.005) as (cam, fake):
+        t0 = loop.time()
+        await feed(fake, 1)
+        f = await cam.read()
+        assert t0 <= f.t_host_s <= loop.time()
+        assert f.age_s == pytest.approx(0.005, abs=1e-9)
+
+
 async def test_timestamps_without_metadata_use_the_frame_timestamp() -> None:
     async with live(fake_kw={"metadata": False}) as (cam, fake):
         await feed(fake, 1, t_hw_s=12.345678)
@@ -514,12 +528,14 @@ async def test_check_reads_each_camera_alone(tmp_path: Path) -> None:
     assert lines[3].startswith(f"eye camera right (playback {right}, serial R415,")
 
 
-async def test_check_refuses_a_short_recording_and_an_unset_side(tmp_path: Path) -> None:
+async def test_check_refuses_a_short_recording(tmp_path: Path) -> None:
     path = str(tmp_path / "short.db3")
     record_db3(path, "L415", K, frames=2)
     with pytest.raises(DeviceFault, match=r"holds only 2 of the 4 frames checked$"):
         await check(backend(playback_left=path, playback_right=path), PreciseClock(), frames=4)
-    with pytest.raises(
-        DeviceFault, match="^eye camera left: neither serial_left nor playback_left is set$"
-    ):
-        await check(backend(serial_left=""), PreciseClock())
+
+
+def test_config_needs_a_serial_or_a_recording_per_side() -> None:
+    with pytest.raises(config.ConfigError, match="serial_left or playback_left must name"):
+        backend(serial_left="")
+    assert backend(serial_left="", playback_left="l.db3").playback_left == "l.db3"

@@ -875,11 +875,15 @@ class RealSenseBackend:
     (SPEC §1), each camera by its serial number, or a recorded `.db3` played back in its place."""
 
     kind: Literal["realsense"]
-    serial_left: str  # the camera that watches the left eye ("" only with playback_left)
+    # the camera that watches the left eye, by the serial number librealsense reports (printed
+    # on the camera; `octbot check` lists the serials connected); "" only with playback_left
+    serial_left: str
     serial_right: str
-    # D415 depth/IR modes at 848 × 480: 6, 15, 30, 60, 90 fps (Intel D400 datasheet)
+    # D415 depth/IR modes at 848 × 480: 6, 15, 30, 60, 90 fps (Intel D400 datasheet; the driver
+    # refuses a rate the camera has no mode for, listing the ones it has)
     fps: int = _f(ge=6, le=90)
-    # IR exposure; 0 = the camera's auto-exposure
+    # IR exposure of the stereo module, µs (librealsense's exposure option: 1–165000 µs on a
+    # D415); 0 = the camera's auto-exposure
     exposure_us: float = _f(ge=0, le=165_000)
     emitter_enabled: bool  # the IR projector (texture for the stereo matcher)
     # RS2_OPTION_INTER_CAM_SYNC_MODE: 0 free-running, 1 master, 2 slave (Intel's multi-camera
@@ -887,8 +891,15 @@ class RealSenseBackend:
     sync_mode_left: int = _f(ge=0, le=2)
     sync_mode_right: int = _f(ge=0, le=2)
     timeout_s: float = _f(gt=0, le=10)  # no frame for this long: the camera is gone
-    playback_left: str  # "" or a .db3 recorded by librealsense, played in the camera's place
+    # "" or a .db3 recorded by librealsense (rs.recorder, the RealSense Viewer), played in the
+    # camera's place; with serial_<side> set too, the recording must be of that camera
+    playback_left: str
     playback_right: str
+
+    def __post_init__(self) -> None:
+        for side in ("left", "right"):
+            if not getattr(self, f"serial_{side}") and not getattr(self, f"playback_{side}"):
+                raise ValueError(f"serial_{side} or playback_{side} must name the {side} camera")
 
 
 @dataclass(frozen=True)

@@ -286,6 +286,7 @@ class RealSenseCamera(AsyncContext):
         self.side = side
         self._clock = clock
         self._want = intrinsics
+        # with None, a placeholder of the mode's size until connect() reads the stream's
         self.intrinsics = intrinsics or Intrinsics(WIDTH_PX, HEIGHT_PX, 1.0, 1.0, 0.0, 0.0)
         self._ctx_given = context
         self.min_delay_s = 1.0 / backend.fps if min_delay_s is None else min_delay_s
@@ -347,10 +348,6 @@ class RealSenseCamera(AsyncContext):
         self.warnings = []
         self._loop = asyncio.get_running_loop()
         self._event = asyncio.Event()
-        if not self.playback_path and not self.serial:
-            raise DeviceFault(
-                f"{self.name}: neither serial_{self.side} nor playback_{self.side} is set"
-            )
         try:
             async with asyncio.timeout(CONNECT_TIMEOUT_S):
                 await asyncio.to_thread(self._open)
@@ -402,8 +399,8 @@ class RealSenseCamera(AsyncContext):
             dev.as_playback().set_status_changed_callback(self._on_playback_status)
         else:
             self._configure(sensor)
+        self._sensor = sensor  # from here on, teardown stops and closes it
         sensor.open([depth_p, ir_p])
-        self._sensor = sensor
         sensor.start(self._on_frame)
 
     def _load_playback(self, ctx: rs.context) -> rs.device:
