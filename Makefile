@@ -14,15 +14,22 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# system libraries: libusb-1.0 (pyrealsense2 loads it: the D415 driver and its tests)
+LIBS := $(VENV)/.libs
+$(LIBS): $(STAMP)
+	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || { apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libusb-1.0-0; }
+	touch $(LIBS)
+
 # system packages the tests need: Debian's chromium for the console's browser tests
 SYSDEPS := $(VENV)/.sysdeps
-$(SYSDEPS): $(STAMP)
+$(SYSDEPS): $(LIBS)
 	command -v chromium >/dev/null 2>&1 || { apt-get update -qq && \
 		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; } || \
 		echo "WARNING: Debian's chromium could not be installed: the browser tests will be skipped"
 	command -v chromium >/dev/null 2>&1 && touch $(SYSDEPS) || true
 
-serve: $(STAMP)
+serve: $(STAMP) $(LIBS)
 	$(BIN)/octbot serve $(ARGS)
 
 test: $(STAMP) $(SYSDEPS)

@@ -37,9 +37,11 @@ import numpy as np
 from octbot.clock import DAEMON_PRIORITY, Clock, enter_realtime, restore_policy, thread_policy
 from octbot.config import (
     MODES,
+    AlazarBackend,
     Config,
     DaqmxGalvoBackend,
     EgmRobotBackend,
+    RealSenseBackend,
     SimBackend,
     ZaberStageBackend,
 )
@@ -113,6 +115,16 @@ def build_cameras(cfg: Config, clock: Clock, sim_world: Callable[[], SimWorld]) 
                               virtual_processing_s=proc_s)
                 for i, side in enumerate(sides)
             ]
+        case RealSenseBackend() as rsb:
+            # the D415s by serial (or their recordings); their frames bring the units' factory
+            # intrinsics, the poses are the calibrated ones ([tracking] eye_camera_*)
+            from octbot.hw.realsense import RealSenseCamera
+
+            sensors += [
+                EyeCameraTask(RealSenseCamera(f"eye_camera_{side}", rsb, side, clock, None),
+                              eye_camera_pose(cfg, side), side, cfg, clock)
+                for side in sides
+            ]
     match cfg.rig.pupil_cameras:
         case SimBackend() if cfg.sim.sensors == "measurement":
             from octbot.sim.devices import SimPupilCameras
@@ -127,6 +139,53 @@ def build_cameras(cfg: Config, clock: Clock, sim_world: Callable[[], SimWorld]) 
                 virtual_processing_s=cfg.sim.pupil_camera.processing_ms * 1e-3,
             ))
     return sensors
+
+
+def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
+               sim_world: Callable[[], SimWorld]) -> object:
+    """The OCT engine with its digitizer (`[rig.digitizer]`): the simulated one synthesises
+    spectra from the world's geometry, fed from the event loop (`GeometryFeed`); the AlazarTech
+    card's come from the card. In its own process (`daemon.oct_process`) or in this one."""
+    realtime = cfg.daemon.realtime and clock.thread_safe
+    match cfg.rig.digitizer:
+        case SimBackend():
+            from octbot.sim.digitizer import GeometryFeed
+
+            if cfg.daemon.oct_process:
+                from octbot.oct.process import OctProcess
+                from octbot.sim.digitizer import process_digitizer
+
+                proc = OctProcess(cfg, state, process_digitizer, live=cfg.daemon.oct_live,
+                                  realtime=realtime)
+                rig.helpers.append(GeometryFeed(sim_world(), clock, proc.feed))  # type: ignore[arg-type]
+                return proc
+            from octbot.oct.service import OctService
+            from octbot.sim.digitizer import GeometryRecorder, RigOptics, SimDigitizer
+
+            recorder = GeometryRecorder()
+            digitizer = SimDigitizer(cfg.oct, recorder, RigOptics.from_config(cfg),
+                                     seed=cfg.sim.seed)
+            rig.helpers.append(
+                GeometryFeed(sim_world(), clock, recorder.record)  # type: ignore[arg-type]
+            )
+            return OctService(cfg.oct, digitizer, state, live=cfg.daemon.oct_live,
+                              ready=lambda: not recorder.empty)
+        case AlazarBackend() as card:
+            from octbot.oct.digitizer_source import alazar_process_digitizer
+
+            if cfg.daemon.oct_process:
+                from octbot.oct.process import OctProcess
+
+                return OctProcess(cfg, state, alazar_process_digitizer,
+                                  live=cfg.daemon.oct_live, realtime=realtime)
+            from octbot.clock import PreciseClock
+            from octbot.hw.alazar import AlazarDigitizer
+            from octbot.oct.digitizer_source import DigitizerSource
+            from octbot.oct.service import OctService
+
+            source = DigitizerSource(AlazarDigitizer(card, PreciseClock()), card.timeout_s,
+                                     samples_per_ascan=cfg.oct.samples_per_ascan)
+            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live)
 
 
 def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
@@ -231,32 +290,8 @@ def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
         rig.mannequin = lambda t, name, value: mannequin_commands.apply(w, t, name, value)
     if cfg.daemon.oct and not clock.virtual:
         # The engine paces itself on the real clock; in virtual time (experiments, tests) the
-        # experiments synthesise their volumes from the recorded run instead. Its digitizer is
-        # the simulated one until the Alazar driver arrives.
-        from octbot.sim.digitizer import GeometryFeed
-
-        if cfg.daemon.oct_process:
-            from octbot.oct.process import OctProcess
-            from octbot.sim.digitizer import process_digitizer
-
-            proc = OctProcess(cfg, state, process_digitizer, live=cfg.daemon.oct_live,
-                              realtime=cfg.daemon.realtime and clock.thread_safe)
-            rig.helpers.append(GeometryFeed(sim_world(), clock, proc.feed))  # type: ignore[arg-type]
-            rig.oct = proc  # type: ignore[assignment]
-        else:
-            from octbot.oct.service import OctService
-            from octbot.sim.digitizer import GeometryRecorder, RigOptics, SimDigitizer
-
-            recorder = GeometryRecorder()
-            digitizer = SimDigitizer(cfg.oct, recorder, RigOptics.from_config(cfg),
-                                     seed=cfg.sim.seed)
-            rig.helpers.append(
-                GeometryFeed(sim_world(), clock, recorder.record)  # type: ignore[arg-type]
-            )
-            rig.oct = OctService(
-                cfg.oct, digitizer, state, live=cfg.daemon.oct_live,
-                ready=lambda: not recorder.empty,
-            )
+        # experiments synthesise their volumes from the recorded run instead.
+        rig.oct = _build_oct(cfg, clock, state, rig, sim_world)  # type: ignore[assignment]
     return rig
 
 

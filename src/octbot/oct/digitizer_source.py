@@ -33,6 +33,7 @@ from collections import deque
 import numpy as np
 from numpy.typing import NDArray
 
+from octbot.config import Config
 from octbot.hw.frames import Digitizer, SpectraBuffer
 from octbot.hw.protocols import DeviceFault
 from octbot.oct.scan import RawBscan, ScanPattern
@@ -157,3 +158,20 @@ class DigitizerSource:
 
 
 __all__ = ["DigitizerSource"]
+
+
+def alazar_process_digitizer(cfg: Config) -> tuple[DigitizerSource, None]:
+    """The AlazarTech card for the OCT engine's own process (`oct.process.OctProcess`; a module-
+    level function, so the spawned child finds it by name). No geometry feed: the spectra are the
+    card's (None where the simulated digitizer takes beam-geometry samples)."""
+    from octbot.clock import PreciseClock
+    from octbot.config import AlazarBackend
+    from octbot.hw.alazar import AlazarDigitizer
+
+    backend = cfg.rig.digitizer
+    if not isinstance(backend, AlazarBackend):
+        raise TypeError(f"[rig.digitizer] is {backend.kind!r}, not 'alazar'")
+    # the engine reads time.monotonic (its default `now`), as PreciseClock does on any thread
+    card = AlazarDigitizer(backend, PreciseClock())
+    return DigitizerSource(card, backend.timeout_s,
+                           samples_per_ascan=cfg.oct.samples_per_ascan), None

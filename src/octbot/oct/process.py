@@ -45,7 +45,8 @@ log = logging.getLogger("octbot.oct")
 # What the child builds its digitizer with: (digitizer, what takes a geometry sample). A module-
 # level function (the spawned child imports it by name), chosen by the daemon where it assembles
 # the rig (`sim.digitizer.process_digitizer` on the simulated one): this module never imports sim.
-DigitizerFactory = Callable[[Config], "tuple[RawSource, Callable[[object], None]]"]
+# A real digitizer takes no geometry (None): the engine then starts at once.
+DigitizerFactory = Callable[[Config], "tuple[RawSource, Callable[[object], None] | None]"]
 
 
 def _child(
@@ -76,13 +77,15 @@ def _child(
     # only then, so compilation (seconds on a cold cache, GIL held) is never inside a run.
     Processor(oc, RollingBackground(oc.samples_per_ascan, oc.background_bscans)).warm_up()
     send(("ready",))
-    started = False
+    started = on_geometry is None
+    if started:
+        engine.start()
     last_stats = 0.0
     try:
         while True:
             msg = geom.recv() if geom.poll(0.5) else ("tick",)
             kind = msg[0]
-            if kind == "geometry":
+            if kind == "geometry" and on_geometry is not None:
                 on_geometry(msg[1])
                 if not started:
                     engine.start()
@@ -104,6 +107,9 @@ def _child(
         pass  # the parent went away
     finally:
         engine.stop()
+        close = getattr(digitizer, "close", None)  # a real card: abort its DMA, free its buffers
+        if close is not None:
+            close()
 
 
 # ----------------------------------------------------------------------------------- the parent

@@ -116,6 +116,9 @@ class OctService:
 
     async def close(self) -> None:
         await asyncio.to_thread(self.engine.stop)
+        close = getattr(self.engine.source, "close", None)  # a real card: abort its DMA
+        if close is not None:
+            await asyncio.to_thread(close)
 
     async def run(self, state: SharedState) -> None:
         """The engine's own threads do the work; this task watches them for failures."""
