@@ -1,4 +1,4 @@
-"""The command line: serve · experiment · bench · calibrate · sim-robot · sim-zaber.
+"""The command line: serve · experiment · bench · check · calibrate · sim-robot · sim-zaber.
 
 Errors are one clear line on stderr, `octbot: error: ...` (argparse's own: `octbot CMD: error:
 ...`), naming the key, file or row at fault, and an exit code:
@@ -245,6 +245,96 @@ def _count(text: str) -> int:
     return value
 
 
+# ---------------------------------------------------------------------------------------- check
+CHECKS = ("robot", "ref-arm", "galvo", "eye-cameras", "pupil-cameras", "digitizer")
+CHECK_STREAM_S = 2.0  # how long a motion device's feedback is watched (assumed: ≫ its cycle)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """One device of `[rig]` alone, on its real driver: connect, read what it streams for a
+    moment, say what was found, close. Nothing moves: no setpoint is written to the robot, the
+    stage or the galvos. A simulated device (kind = "sim") has nothing to check."""
+    from octbot.clock import PreciseClock
+    from octbot.config import SimBackend
+
+    cfg = _load(args)
+    key = args.device.replace("-", "_")
+    backend = getattr(cfg.rig, key)
+    if isinstance(backend, SimBackend):
+        print(f"{args.device}: simulated ([rig.{key}] kind = \"sim\"): nothing to check")
+        return 0
+
+    async def main() -> list[str]:
+        clock = PreciseClock()
+        match args.device:
+            case "eye-cameras":
+                from octbot.hw import realsense
+
+                return await realsense.check(backend, clock)
+            case "pupil-cameras":
+                from octbot.hw import genicam
+
+                return await genicam.check(backend, clock)
+            case "digitizer":
+                from octbot.hw import alazar
+
+                return await alazar.check(backend, clock)
+        return await _check_motion_device(cfg, args.device, clock)
+
+    from octbot.hw.protocols import DeviceFault
+
+    try:
+        lines = asyncio.run(main())
+    except DeviceFault as exc:
+        print(f"{args.device}: FAILED: {_one_line(str(exc))}", file=sys.stderr)
+        return EXIT_FAILURE
+    for line in lines:
+        print(line)
+    return 0
+
+
+async def _check_motion_device(cfg: config_mod.Config, device: str, clock: typing.Any) -> list[str]:
+    """Connect the robot, the stage or the galvo driver alone and watch its task for a moment."""
+    from octbot.state import SharedState
+
+    dev: typing.Any
+    match device:
+        case "robot":
+            from octbot.hw.egm import EgmRobot
+
+            dev = EgmRobot(cfg.rig.robot, cfg, clock)  # type: ignore[arg-type]
+        case "ref-arm":
+            from octbot.hw.zaber import ZaberStage
+
+            dev = ZaberStage(cfg.rig.ref_arm, cfg, clock)  # type: ignore[arg-type]
+        case _:
+            from octbot.hw.daqmx import DaqmxGalvo
+
+            dev = DaqmxGalvo(cfg.rig.galvo, cfg, clock)  # type: ignore[arg-type]
+    state = SharedState()
+    async with dev:
+        task = asyncio.ensure_future(dev.run(state))
+        done, _ = await asyncio.wait({task}, timeout=CHECK_STREAM_S)
+        if done:
+            task.result()  # its failure, as a DeviceFault
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    h = state.health.get(dev.name)
+    if device != "galvo" and (h is None or h.samples == 0):  # the galvos stream nothing back
+        from octbot.hw.protocols import DeviceFault
+
+        raise DeviceFault(f"{device}: connected, but nothing received in {CHECK_STREAM_S:g} s")
+    lines = [f"{device}: connected; {0 if h is None else h.samples} samples in "
+             f"{CHECK_STREAM_S:g} s, link {'down' if h is None else h.link}"]
+    for name, slot in (("robot", state.robot), ("ref-arm", state.stage)):
+        sample = slot.get()
+        if device == name and sample is not None:
+            lines.append(f"{device}: last reading {sample.position_mm}")
+    if h is not None and h.fault:
+        lines.append(f"{device}: reports {h.fault}")
+    return lines
+
+
 # ------------------------------------------------------------------------------------ calibrate
 def cmd_calibrate(args: argparse.Namespace) -> int:
     cfg = _load(args)
@@ -442,6 +532,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--parent-pid", type=int, metavar="PID",
                    help="stop once process PID is no longer the parent (for a spawned twin)")
     r.set_defaults(func=cmd_sim_robot)
+
+    k = sub.add_parser("check", help="check one device of [rig] alone on its driver (no motion)")
+    k.add_argument("device", choices=CHECKS)
+    k.add_argument("--config", type=Path, help="the rig's config, e.g. configs/rig.toml")
+    k.set_defaults(func=cmd_check)
 
     c = sub.add_parser("calibrate", help="calibrate the rig and write the result into a config")
     c.add_argument("what", choices=["cameras", "oct"])

@@ -10,13 +10,23 @@ rendered frame's `t_hw_s` is that mapped stamp), and handed to the host after re
 from the exposure's end. The host keeps the newest `BUFFER_FRAMES`; an older frame nobody read is
 dropped and counted, as librealsense's frame queue and a GenTL buffer pool drop them. The trackers'
 processing time is theirs (slept in virtual time by the tracker task; spent on the real clock).
+
+Rendering. In virtual time a frame is rendered inline, at its mid-exposure (deterministic). On the
+real clock the world is read at mid-exposure on the event loop's thread and the frame rendered on
+the camera's own worker thread: a render costs 25–80 ms of CPU (the pupil cameras at 230 + 140 fps
+would want ≈ 14 cores of this machine), so a rendered camera on the real clock delivers what the
+machine renders in time, and its frame clock skips the rest, counted as dropped frames.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import os
+import threading
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -30,6 +40,8 @@ from octbot.sim.image_config import ImageSimConfig
 from octbot.sim.render_eye import EyeCameraRenderer
 from octbot.sim.render_pupil import EyeAppearance, PupilCameraRenderer, pupil_cameras
 from octbot.sim.world import SimWorld
+
+Rendered = tuple[np.ndarray, "np.ndarray | None", float]  # pixels, depth, mm per depth unit
 
 # frames the host holds for a reader that is behind (librealsense's default frame queue holds a
 # few; assumed 2: the newest and the one before)
@@ -45,6 +57,18 @@ def blink_closure(t_s: float, cfg: ImageSimConfig) -> float:
     if phase >= d:
         return 0.0
     return 1.0 - abs(2 * phase / d - 1.0)
+
+
+# A rendering thread's nice value: the lowest (Linux: 19). Rendering is the simulator's work, not
+# the rig's: the event loop (robot feedback, the console), the trackers and the control loop (which
+# runs SCHED_FIFO) come first, and the rendered cameras get what the machine has left.
+RENDER_NICE = 19
+
+
+def _lowest_priority() -> None:
+    """Run this (worker) thread at RENDER_NICE: Linux keeps a nice value per thread."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RENDER_NICE)
 
 
 class RenderedCamera(SimDevice):
@@ -67,10 +91,17 @@ class RenderedCamera(SimDevice):
         self._ready = asyncio.Event()
         self._producer: asyncio.Future[None] | None = None
         self._error: BaseException | None = None
+        self._pool: ThreadPoolExecutor | None = None
 
-    def capture(self, t_s: float) -> tuple[np.ndarray, np.ndarray | None, float]:
-        """(pixels, depth or None, mm per depth unit) of the frame exposed about `t_s`."""
+    def prepare(self, t_s: float) -> Callable[[], Rendered]:
+        """Read the world for the frame exposed about `t_s` (on the event loop's thread, under
+        the world's lock) and return the rendering of it, which touches nothing shared (the
+        head's motion is a pure function of time) and may run on a worker thread."""
         raise NotImplementedError
+
+    def capture(self, t_s: float) -> Rendered:
+        """(pixels, depth or None, mm per depth unit) of the frame exposed about `t_s`."""
+        return self.prepare(t_s)()
 
     async def connect(self) -> None:
         await super().connect()
@@ -81,26 +112,46 @@ class RenderedCamera(SimDevice):
             self._producer.cancel()
             await asyncio.gather(self._producer, return_exceptions=True)
             self._producer = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
         await super().close()
 
     def _start(self) -> None:
         if self._producer is None:
             self._producer = asyncio.ensure_future(self._produce())
 
+    async def _render(self, t_mid: float) -> Rendered:
+        """In virtual time inline (deterministic); on the real clock on the camera's own worker
+        thread, so that the event loop (robot feedback, the console) is never blocked by it."""
+        job = self.prepare(t_mid)
+        if self.clock.virtual:
+            return job()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"render-{self.name}",
+                                            initializer=_lowest_priority)
+        return await asyncio.get_running_loop().run_in_executor(self._pool, job)
+
     async def _produce(self) -> None:
         loop = asyncio.get_running_loop()
         t0: float | None = None
+        last_seq = -1
         try:
             async for t in self._periodic(self.fps, self.phase_s):
                 t0 = t if t0 is None else t0
+                seq = round((t - t0) * self.fps)
+                # frames the machine could not render in time (on the real clock a render can
+                # take longer than a frame period: the camera's frame clock skips them)
+                self.dropped_frames += max(seq - last_seq - 1, 0)
+                last_seq = seq
                 t_mid = t + 0.5 * self.exposure_s
                 await self.clock.sleep_until(t_mid)
                 self._check()
-                pixels, depth, unit = self.capture(t_mid)
+                pixels, depth, unit = await self._render(t_mid)
                 stamp = self.camera_clock.stamp(t_mid)
                 deliver = t + self.exposure_s + self.deliver_after_s
-                frame = Frame(self.name, round((t - t0) * self.fps), stamp, stamp, deliver,
-                              pixels, self.intrinsics, depth, unit)
+                frame = Frame(self.name, seq, stamp, stamp, deliver, pixels, self.intrinsics,
+                              depth, unit)
                 loop.call_at(max(deliver, self.clock.now()), self._deliver, frame)
         except asyncio.CancelledError:
             raise
@@ -156,7 +207,7 @@ class RenderedEyeCamera(RenderedCamera):
             (cfg.min_depth_mm, cfg.max_depth_mm), self.unit.disparity_offset_px,
         )
 
-    def capture(self, t_s: float) -> tuple[np.ndarray, np.ndarray | None, float]:
+    def prepare(self, t_s: float) -> Callable[[], Rendered]:
         w = self.world
         with w.lock:
             w.advance(t_s)
@@ -164,18 +215,20 @@ class RenderedEyeCamera(RenderedCamera):
             robot = w.robot.position_mm
 
         def head_at(tau: float) -> Array | None:
-            # the head's motion profile is a pure function of time (the plants are what the
-            # lock guards)
             if not present:
                 return None
             return 0.5 * (w.head.apex_mm("left", tau) + w.head.apex_mm("right", tau))
 
         ic = self.icfg
-        f = self.renderer.render_exposure(
-            head_at, t_s, self.exposure_s, robot, ic.motion_blur_step_px,
-            ic.motion_blur_max_subframes,
-        )
-        return f.ir, f.depth_mm, ic.depth_unit_mm
+
+        def render() -> Rendered:
+            f = self.renderer.render_exposure(
+                head_at, t_s, self.exposure_s, robot, ic.motion_blur_step_px,
+                ic.motion_blur_max_subframes,
+            )
+            return f.ir, f.depth_mm, ic.depth_unit_mm
+
+        return render
 
 
 class PupilScene:
@@ -208,7 +261,7 @@ class PupilScene:
         self._focal_prev = (t_s, focal)
         return self._scanner_v
 
-    def capture(self, which: str, t_s: float, exposure_s: float) -> np.ndarray:
+    def prepare(self, which: str, t_s: float, exposure_s: float) -> Callable[[], np.ndarray]:
         """The frame exposed about `t_s`: the eyes relative to the moving cameras averaged over
         the exposure (motion blur). The head's motion is exact at every sub-frame; the cameras'
         is the scanner's over its last capture interval (≤ 7 ms), held over the exposure."""
@@ -229,8 +282,8 @@ class PupilScene:
 
         ic = self.icfg
         r = self.r_inline if which == "inline" else self.r_offset
-        return r.render_exposure(apices_at, t_s, exposure_s, [look, look],
-                                 ic.motion_blur_step_px, ic.motion_blur_max_subframes)
+        return lambda: r.render_exposure(apices_at, t_s, exposure_s, [look, look],
+                                         ic.motion_blur_step_px, ic.motion_blur_max_subframes)
 
 
 class RenderedPupilCamera(RenderedCamera):
@@ -255,8 +308,9 @@ class RenderedPupilCamera(RenderedCamera):
         self.scene = scene
         self.which = which
 
-    def capture(self, t_s: float) -> tuple[np.ndarray, np.ndarray | None, float]:
-        return self.scene.capture(self.which, t_s, self.exposure_s), None, 1.0
+    def prepare(self, t_s: float) -> Callable[[], Rendered]:
+        job = self.scene.prepare(self.which, t_s, self.exposure_s)
+        return lambda: (job(), None, 1.0)
 
 
 def rendered_pupil_cameras(world: SimWorld, clock: Clock, rng_index: int,
