@@ -317,15 +317,15 @@ async def _check_motion_device(cfg: config_mod.Config, device: str, clock: typin
         done, _ = await asyncio.wait({task}, timeout=CHECK_STREAM_S)
         if done:
             task.result()  # its failure, as a DeviceFault
+        h = state.health.get(dev.name)
+        samples, link = (0, "down") if h is None else (h.samples, h.link)  # before closing
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
-    h = state.health.get(dev.name)
-    if device != "galvo" and (h is None or h.samples == 0):  # the galvos stream nothing back
+    if device != "galvo" and samples == 0:  # the galvos stream nothing back
         from octbot.hw.protocols import DeviceFault
 
         raise DeviceFault(f"{device}: connected, but nothing received in {CHECK_STREAM_S:g} s")
-    lines = [f"{device}: connected; {0 if h is None else h.samples} samples in "
-             f"{CHECK_STREAM_S:g} s, link {'down' if h is None else h.link}"]
+    lines = [f"{device}: connected; {samples} samples in {CHECK_STREAM_S:g} s, link {link}"]
     for name, slot in (("robot", state.robot), ("ref-arm", state.stage)):
         sample = slot.get()
         if device == name and sample is not None:
