@@ -539,3 +539,60 @@ def test_config_needs_a_serial_or_a_recording_per_side() -> None:
     with pytest.raises(config.ConfigError, match="serial_left or playback_left must name"):
         backend(serial_left="")
     assert backend(serial_left="", playback_left="l.db3").playback_left == "l.db3"
+
+
+async def test_the_daemons_eye_camera_task_tracks_a_replay_as_it_tracked_live(
+    tmp_path: Path,
+) -> None:
+    """The daemon's path end to end: rendered frames of a head through a software D415 into
+    `RealSenseCamera` and the eye camera's tracker task (both eyes, frame checks, the worker
+    thread), recorded while live; the recording played back through a new camera and task
+    publishes the same estimates, to the last bit, with the same timestamps."""
+    from octbot.sim.calibration_sim import eye_camera
+    from octbot.sim.render_eye import EyeCameraRenderer
+    from octbot.state import SharedState
+    from octbot.tracking.camera_tasks import EyeCameraTask, eye_camera_pose
+
+    cfg = config.load()
+    eye_cam = eye_camera(cfg, "left", cfg.sim.image)
+    renderer = EyeCameraRenderer(eye_cam, cfg.sim.image, np.random.default_rng(1))
+    head = np.array(cfg.sim.head.position_mm)
+    shots = [renderer.render(head + np.array([0.0, 1.0 * n, 0.5 * n])) for n in range(5)]
+    k = eye_cam.intrinsics
+    path = str(tmp_path / "left.db3")
+    clock = LoopClock()
+
+    async def run(cam: RealSenseCamera, inject=None) -> tuple[list, BaseException | None]:
+        task = EyeCameraTask(cam, eye_camera_pose(cfg, "left"), "left", cfg, clock)
+        task.log = []
+        async with task:
+            job = asyncio.ensure_future(task.run(SharedState()))
+            for n, shot in enumerate(shots, 1):
+                if inject is not None:  # the camera's clock: the host's, as a D415's is mapped
+                    await asyncio.to_thread(inject, shot.ir, shot.depth_mm, n, time.monotonic())
+                await wait_for_async(lambda n=n: len(task.log) >= n or job.done(), 30.0,
+                                     f"estimate {n}")
+            if inject is not None:
+                job.cancel()
+            ended = (await asyncio.gather(job, return_exceptions=True))[0]
+        return [e for e, _ in task.log], ended if isinstance(ended, BaseException) else None
+
+    ctx = rs.context()
+    fake = SoftwareD415(ctx, "L415", k)
+    recorder = rs.recorder(path, fake.device)
+    live_est, _ = await run(RealSenseCamera("eye_camera_left", backend(), "left", clock, k,
+                                            context=ctx), fake.inject)
+    del recorder, fake
+    gc.collect()  # the recorder writes the file out when it goes
+    assert len(live_est) == len(shots)
+    assert sum(e.left_mm is not None for e in live_est) >= len(shots) - 1  # video mode settles
+
+    replay_est, ended = await run(RealSenseCamera(
+        "eye_camera_left", backend(serial_left="", playback_left=path), "left", clock, k))
+    assert isinstance(ended, PlaybackEnded)  # the recording's end ends the device
+    assert len(replay_est) == len(live_est)
+    for a, b in zip(live_est, replay_est, strict=True):
+        for eye in ("left", "right"):
+            pa, pb = a.eye(eye), b.eye(eye)
+            assert (pa is None) == (pb is None)
+            assert pa is None or np.array_equal(pa, pb)  # the same estimate, to the last bit
