@@ -894,17 +894,73 @@ class RealSenseBackend:
 @dataclass(frozen=True)
 class GenicamBackend:
     """The inline and offset pupil cameras over GenICam (harvesters + a GenTL producer:
-    Spinnaker's on the rig; hw/genicam.py)."""
+    Spinnaker's on the rig; hw/genicam.py), each camera by its serial number, configured through
+    SFNC node names. `apply_*` say which settings the driver writes: a setting asked for whose
+    node the device lacks is refused at connect (naming the node); one not asked for is left as
+    the device has it and reported as read back (`octbot check`). The rig asks for all three;
+    the simulated producer of the tests (genicam's viky.cti) has no exposure or trigger nodes."""
 
     kind: Literal["genicam"]
-    producer: str  # the GenTL producer file (.cti)
-    inline_serial: str  # the FLIR Blackfly S 04S2M through the objective
-    offset_serial: str  # the Blackfly 13E4C beside it
-    pixel_format: str  # GenApi PixelFormat, e.g. "Mono8"
-    inline_exposure_us: float = _f(gt=0)
-    offset_exposure_us: float = _f(gt=0)
-    trigger_source: str  # "" free-running at the configured rates, else e.g. "Line0"
-    timeout_s: float = _f(gt=0, le=10)
+    # the GenTL producer file; on the rig Spinnaker's, e.g.
+    # /opt/spinnaker/lib/spinnaker-gentl/Spinnaker_GenTL.cti (read at connect, not at load)
+    producer: str
+    inline_serial: str  # the FLIR Blackfly S BFS-U3-04S2M through the objective (its label)
+    offset_serial: str  # the Blackfly BFLY-PGE-13E4C beside it
+    # PixelFormat (PFNC names): the 8-bit formats the driver turns into a grey image (a 10/12-bit
+    # one is wasted on the 8-bit trackers). The 04S2M is mono (SPEC §1); the 13E4C is colour,
+    # Bayer BG (rig-figures §4): "Mono8" has the camera convert (a third of RGB8's bytes on the
+    # GigE link), "BayerBG8" the host
+    inline_pixel_format: Literal[
+        "Mono8", "BayerRG8", "BayerBG8", "BayerGR8", "BayerGB8", "RGB8", "BGR8", "RGBa8", "BGRa8"
+    ]
+    offset_pixel_format: Literal[
+        "Mono8", "BayerRG8", "BayerBG8", "BayerGR8", "BayerGB8", "RGB8", "BGR8", "RGBa8", "BGRa8"
+    ]
+    # AcquisitionFrameRate: 230 and 140 fps (SPEC §1; the 04S2M's maximum is 522 fps at 720 ×
+    # 540, rig-figures §4; the 13E4C's NOT FOUND); with a trigger_source, the rate expected
+    inline_fps: float = _f(gt=0, le=1000)
+    offset_fps: float = _f(gt=0, le=1000)
+    # ExposureTime (µs) with ExposureAuto Off; the 04S2M takes 4 µs … 30 s (rig-figures §4)
+    inline_exposure_us: float = _f(ge=4, le=30e6)
+    offset_exposure_us: float = _f(ge=4, le=30e6)
+    # from the exposure's end to the host having the frame at best (readout + transfer): the
+    # fixed part of the delivery delay that `ClockMap` takes off, with half the exposure, to
+    # stamp a frame at mid-exposure. NOT FOUND for either camera (rig-figures §4): estimates,
+    # as [sim.pupil_camera] inline/offset_readout_ms + _transfer_ms
+    inline_readout_transfer_ms: float = _f(ge=0, le=1000)
+    offset_readout_transfer_ms: float = _f(ge=0, le=1000)
+    # "" free-running at the configured rates (TriggerMode Off), else the frame-start trigger's
+    # TriggerSource, e.g. "Line0" (TriggerMode On)
+    trigger_source: str
+    apply_exposure: bool  # write ExposureAuto = Off and ExposureTime
+    apply_frame_rate: bool  # write AcquisitionFrameRateEnable and AcquisitionFrameRate
+    apply_trigger: bool  # write TriggerSelector, TriggerMode and TriggerSource
+    # the data stream's StreamBufferHandlingMode (GenTL SFNC; Spinnaker and viky have it):
+    # "NewestOnly" hands the tracker the latest frame and overwrites older ones (counted as
+    # dropped) instead of queueing latency; "" leaves the producer's own mode
+    buffer_handling: str
+    # refuse a producer whose buffers carry no timestamp (Spinnaker's do); false stamps frames
+    # at their arrival instead (the simulated producer has no timestamps)
+    require_device_timestamps: bool
+    timeout_s: float = _f(gt=0, le=10)  # no frame for this long: the camera is gone
+
+    def __post_init__(self) -> None:
+        if not self.inline_serial or not self.offset_serial:
+            raise ValueError("inline_serial and offset_serial must name the cameras")
+        if self.inline_serial == self.offset_serial:
+            raise ValueError(f"inline_serial and offset_serial are both {self.inline_serial!r}")
+        if self.trigger_source and not self.apply_trigger:
+            raise ValueError("a trigger_source needs apply_trigger = true")
+        if self.apply_exposure and self.apply_frame_rate and not self.trigger_source:
+            for role, exp_us, fps in (
+                ("inline", self.inline_exposure_us, self.inline_fps),
+                ("offset", self.offset_exposure_us, self.offset_fps),
+            ):
+                if exp_us >= 1e6 / fps:
+                    raise ValueError(
+                        f"{role}_exposure_us = {exp_us:g} does not fit the frame period "
+                        f"({1e6 / fps:.0f} µs at {fps:g} fps)"
+                    )
 
 
 @dataclass(frozen=True)
