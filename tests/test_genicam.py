@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import re
+import threading
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -26,7 +27,7 @@ import pytest
 
 from octbot import config
 from octbot.camera import Intrinsics
-from octbot.clock import LoopClock
+from octbot.clock import LoopClock, PreciseClock
 from octbot.hw.frames import Camera
 from octbot.hw.genicam import PIXEL_FORMATS, GenicamCamera, GenicamSystem, check, to_grey
 from octbot.hw.protocols import DeviceFault
@@ -171,6 +172,18 @@ def test_to_grey_formats() -> None:
     assert cv2.COLOR_BayerRGGB2GRAY == cv2.COLOR_BayerBG2GRAY  # the shift the driver avoids
 
 
+async def test_a_thread_safe_clock_is_read_when_the_frame_arrives() -> None:
+    clock = PreciseClock()  # the daemon's: read in the worker, as the buffer arrives
+    system = GenicamSystem(backend(), clock)
+    cam = system.camera("inline", INLINE)
+    async with connected(cam):
+        before = clock.now()
+        frame = await cam.read()
+        after = clock.now()
+    assert before <= frame.t_host_s <= after
+    assert frame.t_s == pytest.approx(frame.t_host_s - 2.9e-3)
+
+
 async def test_wrong_serial_names_the_serials_found() -> None:
     system = GenicamSystem(backend(inline_serial="7"), LoopClock())
     text = await connect_fails(system.camera("inline", INLINE))
@@ -304,6 +317,38 @@ async def test_a_slow_consumer_counts_the_frames_it_missed() -> None:
         gap = second.seq - first.seq - 1
         assert gap >= 3
         assert cam.dropped_frames == gap  # the frame ids' gap and the producer's count agree
+
+
+async def test_waiting_for_frames_leaves_other_threads_running() -> None:
+    # genicam's bindings hold the GIL inside EventGetData: a fetch that waited there would hold
+    # up every other thread for its whole wait (measured: 1 ms sleeps took 7-10 ms at the
+    # median). The driver polls, so another thread's 1 ms sleeps stay near 1 ms (1.2 ms at the
+    # median on an idle 2-core machine); 4 ms leaves room for a loaded one.
+    system = GenicamSystem(backend(inline_fps=20.0), LoopClock())  # the worker mostly waits
+    cam = system.camera("inline", INLINE)
+    gaps_s: list[float] = []
+    done = threading.Event()
+
+    def sleeper() -> None:
+        last = time.perf_counter()
+        while not done.is_set():
+            time.sleep(0.001)
+            now = time.perf_counter()
+            gaps_s.append(now - last)
+            last = now
+
+    async with connected(cam):
+        await cam.read()
+        thread = threading.Thread(target=sleeper)
+        thread.start()
+        try:
+            for _ in range(8):  # 0.4 s of waiting for frames
+                await asyncio.wait_for(cam.read(), 5.0)
+        finally:
+            done.set()
+            thread.join(5.0)
+    assert len(gaps_s) > 20
+    assert sorted(gaps_s)[len(gaps_s) // 2] < 4e-3
 
 
 async def test_one_producer_one_system_per_process() -> None:

@@ -58,12 +58,23 @@ NewestOnly: each gap equals the growth of its underrun count), so `dropped_frame
 of the two counts since the first frame read, never their sum: a producer whose frame ids are
 its own delivery count still shows its losses.
 
-Threads. harvesters' fetch blocks, and its objects are not meant to be used from two threads at
-once, so each camera has one worker thread of its own: connect, every fetch and close run there,
-in order. A read that is cancelled leaves its fetch to end at its deadline, and the camera's
-close queues behind it; a close therefore never tears the acquirer down under a fetch. The
-acquirer is made in that worker, not on the main thread, where harvesters would install its own
-SIGINT handler over the daemon's.
+Threads. harvesters' objects are not meant to be used from two threads at once, so each camera
+has one worker thread of its own: connect, every fetch and close run there, in order. A read that
+is cancelled leaves its fetch to end at its deadline, and the camera's close queues behind it; a
+close therefore never tears the acquirer down under a fetch. The acquirer is made in that worker,
+not on the main thread, where harvesters would install its own SIGINT handler over the daemon's.
+
+The GIL. genicam's bindings hold Python's GIL through every GenTL call, the wait in EventGetData
+included, so harvesters' blocking fetch stalls every thread of the process while it waits
+(measured here with viky: another thread's 1 ms sleeps took 7 ms at the median with harvesters'
+default 1 ms waits, 10.5 ms with 10 ms waits; the control loop's 4 ms cycle would not survive
+it). The worker therefore never waits inside the library: it asks the stream how many buffers
+await delivery (STREAM_INFO_NUM_AWAIT_DELIVERY, which GenTL makes mandatory and which returns at
+once), sleeps `POLL_S` between asks (a sleep lets the GIL go), and takes a buffer that is there
+with EventGetData's timeout at 0 (measured: 1 ms sleeps of another thread then take 1.1 ms at
+the median, 2.5-3.4 ms at the 99th percentile, as with no camera at all: 1.2 and 3.0). A producer
+without that count is polled with a fetch that gives up at once. The price: a frame waits up to
+`POLL_S` longer, and the sleeps' wake-ups cost CPU (≈ 45 µs each on the 2-core test machine).
 
 Faults: no frame for `timeout_s` → `DeviceFault("pupil_inline: no frame for 0.5 s")`; a camera
 that errors or disappears (a GenTL/GenApi exception, or any other from the library) → one-line
@@ -114,11 +125,13 @@ GENICAM_ERRORS = (genapi.GenericException, gentl.GenericException)
 # rounding (the exposure steps with the sensor's line time): 1 % (assumed) is rounding, more is
 # a setting the device did not take
 READBACK_TOLERANCE = 0.01
-# harvesters waits for a buffer in GenTL EventGetData calls of this length and checks the fetch's
-# deadline between them; a wait returns as soon as a buffer arrives, so the length bounds only
-# how late a timeout is noticed (10 ms, assumed) and the wake-ups of an idle wait (its default,
-# 1 ms, wakes 1000 times a second)
-EVENT_WAIT_MS = 10
+# the worker's sleep between asking the stream for a buffer (see "The GIL"): a frame is taken up
+# to 0.5 ms after it arrived (an eighth of the inline camera's 4.35 ms frame at 230 fps), for
+# ≈2000 wake-ups a second at most (assumed balance)
+POLL_S = 0.5e-3
+# a fetch asked for a buffer that is there gives up after this (its EventGetData calls, each with
+# a timeout of 0, are then spent): it holds the GIL in short calls only
+FETCH_SPIN_S = 1e-4
 CHECK_FRAMES = 10  # frames `check` reads from each camera
 
 # PFNC pixel format → bytes per pixel, and OpenCV's conversion to grey (None: Mono8, copied)
@@ -332,7 +345,7 @@ class GenicamSystem:
                 f"serials {listed}"
             )
         config = ParameterSet(
-            {ParameterKey.TIMEOUT_PERIOD_ON_UPDATE_EVENT_DATA_CALL: EVENT_WAIT_MS}
+            {ParameterKey.TIMEOUT_PERIOD_ON_UPDATE_EVENT_DATA_CALL: 0}  # ms: never wait in it
         )
         try:
             return h.create(found[0], config=config)
@@ -409,6 +422,7 @@ class _Device:
         self._frame_ids = True
         self._incomplete = _Counter()
         self._underrun_ok = True
+        self._await_count = True  # the producer counts buffers awaiting delivery
         self._lost_base: int | None = None
         self._closed = False
 
@@ -458,11 +472,14 @@ class _Device:
         try:
             if node.value != value:
                 node.value = value
-            return node.value
+            got = node.value
         except GENICAM_ERRORS as exc:
             raise DeviceFault(
                 f"{self.who}: cannot set {name} = {value!r}: {_one_line(exc)}{_allowed(node)}"
             ) from None
+        if not isinstance(value, float) and got != value:  # floats: `_check_float`
+            raise DeviceFault(f"{self.who}: {name} reads back {got!r}, not the {value!r} set")
+        return got
 
     def _read(self, nm: Any, name: str) -> Any:
         """A node's value, or None where the device has none or it cannot be read."""
@@ -580,26 +597,42 @@ class _Device:
     # ----------------------------------------------------------------------------------- frames
     def fetch(self, timeout_s: float) -> _Raw:
         """The next whole frame, copied out; DeviceFault after `timeout_s` without one, or when
-        the camera fails."""
+        the camera fails. Polls (see "The GIL"): never waits inside the library."""
         ia = self.ia
         if ia is None:
             raise DeviceFault(f"{self.name}: not connected")
         deadline = time.monotonic() + timeout_s
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:  # (harvesters waits forever for a timeout of 0)
-                raise DeviceFault(f"{self.name}: no frame for {timeout_s:g} s")
-            try:
-                # None: none within the time, or one incomplete (discarded): the deadline decides
-                buf = ia.try_fetch(timeout=remaining)
+        try:
+            while True:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise DeviceFault(f"{self.name}: no frame for {timeout_s:g} s")
+                if not self._awaiting(ia):
+                    time.sleep(min(POLL_S, remaining))
+                    continue
+                # None: not there after all, or incomplete (discarded and counted)
+                buf = ia.try_fetch(timeout=FETCH_SPIN_S)
                 if buf is None:
+                    if not self._await_count:
+                        time.sleep(min(POLL_S, remaining))
                     continue
                 with buf:  # back to the producer however the copy ends
                     return self._take(buf)
-            except DeviceFault:
-                raise
-            except Exception as exc:
-                raise DeviceFault(f"{self.who}: the camera failed: {_one_line(exc)}") from None
+        except DeviceFault:
+            raise
+        except Exception as exc:
+            raise DeviceFault(f"{self.who}: the camera failed: {_one_line(exc)}") from None
+
+    def _awaiting(self, ia: ImageAcquirer) -> bool:
+        """Whether a buffer awaits delivery (True where the producer cannot say)."""
+        if not self._await_count:
+            return True
+        try:
+            return int(ia.data_streams[0].module.num_awaiting_delivery) > 0
+        except GENICAM_ERRORS:
+            self._await_count = False
+            log.info("%s: the producer does not count buffers awaiting delivery", self.who)
+            return True
 
     def _take(self, buf: Any) -> _Raw:
         t_host_s = self.clock.now() if self.clock.thread_safe else None
