@@ -610,11 +610,11 @@ class _Device:
                 if not self._awaiting(ia):
                     time.sleep(min(POLL_S, remaining))
                     continue
-                # None: not there after all, or incomplete (discarded and counted)
+                # None: not signalled yet, or incomplete (discarded and counted); the sleep keeps
+                # a producer whose count and events disagree from spinning until the deadline
                 buf = ia.try_fetch(timeout=FETCH_SPIN_S)
                 if buf is None:
-                    if not self._await_count:
-                        time.sleep(min(POLL_S, remaining))
+                    time.sleep(min(POLL_S, remaining))
                     continue
                 with buf:  # back to the producer however the copy ends
                     return self._take(buf)
