@@ -300,3 +300,28 @@ def test_blink_schedule() -> None:
     assert blink_closure(0.15, cfg) == 1.0
     assert blink_closure(1.0, cfg) == 0.0
     assert blink_closure(0.15, image_config.default()) == 0.0
+
+
+def test_the_rig_puts_its_real_cameras_behind_the_same_tracker_tasks() -> None:
+    """configs/rig.toml: the D415 drivers and the GenICam cameras, read by the tracker tasks the
+    rendered cameras feed, with no simulated part built (nothing is connected here)."""
+    from pathlib import Path
+
+    from octbot.daemon import build_cameras
+    from octbot.hw.genicam import GenicamCamera
+    from octbot.hw.realsense import RealSenseCamera
+
+    cfg = config.load(Path(__file__).parents[1] / "configs" / "rig.toml")
+
+    def no_world() -> SimWorld:
+        raise AssertionError("the real cameras need no simulated world")
+
+    sensors = build_cameras(cfg, LoopClock(), no_world)
+    eyes = [s for s in sensors if isinstance(s, EyeCameraTask)]
+    pupils = [s for s in sensors if isinstance(s, PupilCamerasTask)]
+    assert len(sensors) == 3 and len(eyes) == 2 and len(pupils) == 1
+    assert all(isinstance(e.camera, RealSenseCamera) for e in eyes)
+    assert [e.side for e in eyes] == ["left", "right"]
+    p = pupils[0]
+    assert isinstance(p.inline, GenicamCamera) and isinstance(p.offset, GenicamCamera)
+    assert p.inline.intrinsics.shape == (540, 720) and p.offset.intrinsics.shape == (1024, 1280)

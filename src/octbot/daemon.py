@@ -41,6 +41,7 @@ from octbot.config import (
     Config,
     DaqmxGalvoBackend,
     EgmRobotBackend,
+    GenicamBackend,
     RealSenseBackend,
     SimBackend,
     ZaberStageBackend,
@@ -137,6 +138,17 @@ def build_cameras(cfg: Config, clock: Clock, sim_world: Callable[[], SimWorld]) 
             sensors.append(PupilCamerasTask(
                 inline, offset, pupil_tracker(cfg), cfg, clock,
                 virtual_processing_s=cfg.sim.pupil_camera.processing_ms * 1e-3,
+            ))
+        case GenicamBackend() as gc_backend:
+            # both FLIR cameras through one Harvester on the GenTL producer (Spinnaker's); their
+            # sizes and focal lengths are the calibrated geometry's ([tracking] pupil_*)
+            from octbot.hw.genicam import GenicamSystem
+
+            tracker = pupil_tracker(cfg)
+            system = GenicamSystem(gc_backend, clock)
+            sensors.append(PupilCamerasTask(
+                system.camera("inline", tracker.inline.intrinsics),
+                system.camera("offset", tracker.offset.intrinsics), tracker, cfg, clock,
             ))
     return sensors
 
