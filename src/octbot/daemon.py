@@ -571,8 +571,11 @@ class Daemon:
             "aligned": bool(s is not None and s.aligned),
             "faults": list(self.state.faults),
             "devices": {
-                name: {"link": h.link, "samples": h.samples, "errors": h.errors,
-                       "fault": h.fault, "last_error": h.last_error}
+                name: {"link": h.link, "samples": h.samples,
+                       "rate_hz": round(h.samples / duration_s, 1), "errors": h.errors,
+                       "fault": h.fault, "last_error": h.last_error,
+                       **({"dropped": h.dropped, "late": h.late}
+                          if h.dropped or h.late else {})}
                 for name, h in self.state.health.items()
             },
         }
