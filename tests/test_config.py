@@ -313,3 +313,14 @@ def test_a_backend_is_a_tagged_table(tmp_path: Path, cfg: config.Config) -> None
         config.load(p)
     with pytest.raises(ConfigError, match=r"'rig\.robot\.port' = 70000 is above its maximum"):
         config.replace(cfg, rig={"robot": {**EGM, "port": 70000}})
+
+
+def test_the_real_rigs_config_names_only_real_drivers_and_never_arms_itself() -> None:
+    from octbot.config import SimBackend
+
+    root = Path(__file__).parents[1]
+    cfg = config.load(root / "configs" / "rig.toml")
+    r = cfg.rig
+    backends = (r.robot, r.ref_arm, r.galvo, r.eye_cameras, r.pupil_cameras, r.digitizer)
+    assert not any(isinstance(b, SimBackend) for b in backends)
+    assert cfg.control.auto_arm is False  # a patient in front of a real robot: the operator arms
