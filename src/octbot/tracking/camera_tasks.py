@@ -105,6 +105,7 @@ class EyeCameraTask(AsyncContext):
         model = CameraModel(intrinsics, self.pose)
         other: Literal["left", "right"] = "right" if self.side == "left" else "left"
         self.tracker = EyeTracker(model, self.side, scanner=self.scanner)
+        # the other eye in the designated tracker's face (`track_in_face`): one face detection
         self.other_tracker = EyeTracker(model, other, scanner=self.scanner)
 
     async def connect(self) -> None:
@@ -144,7 +145,14 @@ class EyeCameraTask(AsyncContext):
         if frame.intrinsics != self.tracker.camera.intrinsics:
             self._trackers_for(frame.intrinsics)
         res = self._run_tracker(self.tracker, frame, tool_mm)
-        other = self._run_tracker(self.other_tracker, frame, tool_mm)
+        try:  # the other eye in the face the designated tracker used on this frame
+            self.other_tracker.depth_unit_mm = frame.depth_unit_mm
+            track = self.other_tracker.track_in_face
+            other = track(frame.pixels, frame.depth, res.face_px, tool_mm)  # type: ignore[arg-type]
+        except Exception as exc:  # a tracker bug on one frame must not stop the camera
+            log.warning("%s: tracking the other eye failed: %s", self.name, exc)
+            self.other_tracker.reset()
+            other = EyeTrack("lost", reason=f"tracker error: {exc}")
         self.last = res
         pos = {
             self.tracker.eye: res.position_mm if res.status == "found" else None,

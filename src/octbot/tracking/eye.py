@@ -65,8 +65,19 @@ class EyeTrackerParams:
     face_scale: int = 4  # the face is searched on a 4× reduced image (speed)
     eye_scale: int = 2  # the eye on a 2× reduced face window
     min_face_px: int = 96  # smallest face searched at full resolution (≈ 1.0 m away for a D415)
-    track_size_tolerance: float = 0.25  # video mode: face size within ±25 % of the last one
+    track_size_tolerance: float = 0.25  # video mode: face (and eye) size within ±25 % of the last
     occlusion_hold_frames: int = 10  # frames the last face box is trusted when the face is hidden
+    # video mode: the eye is searched first within this many eye-box widths around the last eye
+    # box (a head at 100 mm/s moves ≈ 3.3 mm per frame at 30 fps, a tenth of the ≈ 35 mm box;
+    # the other eye's box, 63 mm away, cannot fit in: its near edge lies ≈ 1.3 widths off)
+    eye_track_pad: float = 0.4
+    # video mode: the face is searched first in a tight window (this many face widths around the
+    # last face, its size within ±`tight_size_tolerance`): between two frames of the D415's 19 fps
+    # the rig's fastest head motion (the stage's 150 mm/s steps, [sim] step_speed_mm_s) moves the
+    # ≈ 150 mm face ≈ 8 mm, 0.05 of its width, and its size by 2 % at 0.4 m. Measured: a third of
+    # the cost of the wider search, which runs when the tight one finds nothing
+    tight_pad: float = 0.1
+    tight_size_tolerance: float = 0.1
     min_iris_contrast_dn: float = 12.0  # iris darker than the eye's surroundings by this much
     opening_half_width: float = 0.42  # eye-opening ellipse, in units of the eye box width
     opening_half_height: float = 0.16
@@ -145,9 +156,14 @@ def frame_problem(ir: object, depth: object, shape: tuple[int, int]) -> str | No
 
 
 def landmark_mean_mm(
-    camera: Camera, depth_mm: NDArray[np.uint16], polygon_px: NDArray[np.float64],
-    depth_unit_mm: float = 1.0, outlier_mm: float = 12.0, min_valid_fraction: float = 0.4,
-    scanner_mm: tuple[Array, Array] | None = None, min_visible_fraction: float = 0.2,
+    camera: Camera,
+    depth_mm: NDArray[np.uint16],
+    polygon_px: NDArray[np.float64],
+    depth_unit_mm: float = 1.0,
+    outlier_mm: float = 12.0,
+    min_valid_fraction: float = 0.4,
+    scanner_mm: tuple[Array, Array] | None = None,
+    min_visible_fraction: float = 0.2,
 ) -> LandmarkDepth:
     """The mean 3D position (parent frame of `camera`) of the valid depth pixels inside the
     landmark polygon, and how many pixels it used. Pixels without depth (0), pixels inside the box
@@ -229,7 +245,12 @@ def _parabola_vertex(a: float, b: float, c: float) -> float:
 
 @dataclass
 class EyeTracker:
-    """The tracker of one eye camera (`camera`: intrinsics and pose in the robot frame)."""
+    """The tracker of one eye camera (`camera`: intrinsics and pose in the robot frame).
+
+    One camera's two eyes share one face detection: the designated eye's tracker runs the face
+    stage (`track`: video-mode detection, the held face through occlusion), the other eye's
+    tracker searches its eye in the face box that gave (`track_in_face`), so a frame costs one
+    face detection, not two. Each tracker keeps its own eye's video mode."""
 
     camera: Camera
     eye: Literal["left", "right"]  # the designated eye (paper: left camera → left eye)
@@ -240,6 +261,7 @@ class EyeTracker:
     _face: Box | None = field(default=None, init=False, repr=False)
     _face_age: int = field(default=0, init=False, repr=False)
     _eye_centre: tuple[float, float] | None = field(default=None, init=False, repr=False)
+    _eye: Box | None = field(default=None, init=False, repr=False)  # last frame's eye (video mode)
 
     def __post_init__(self) -> None:
         self._face_cascade = _cascade("haarcascade_frontalface_default.xml")
@@ -249,40 +271,58 @@ class EyeTracker:
         self._face = None
         self._face_age = 0
         self._eye_centre = None
+        self._eye = None
 
     # ---------------------------------------------------------------------------- detection
     def find_face(self, grey: NDArray[np.uint8]) -> Box | None:
-        """The largest face (full-resolution box), searched near the last one first."""
+        """The largest face (full-resolution box), searched near the last one first (in a tight
+        window, then a wider one), else in the whole frame."""
         p = self.params
         s = p.face_scale
         small = cv2.resize(grey, None, fx=1 / s, fy=1 / s, interpolation=cv2.INTER_AREA)
         if self._face is not None:
-            x, y, w, h = (v / s for v in self._face)
-            pad = 0.4 * w
-            x0, y0 = int(max(x - pad, 0)), int(max(y - pad, 0))
-            x1 = int(min(x + w + pad, small.shape[1]))
-            y1 = int(min(y + h + pad, small.shape[0]))
-            lo = max(int(w * (1 - p.track_size_tolerance)), 20)
-            hi = int(w * (1 + p.track_size_tolerance)) + 1
-            found = self._face_cascade.detectMultiScale(
-                small[y0:y1, x0:x1], 1.12, 3, minSize=(lo, lo), maxSize=(hi, hi)
-            )
-            if len(found):
-                return self._largest(found, s, (x0, y0))
+            last = tuple(v / s for v in self._face)
+            for pad, tol in ((p.tight_pad, p.tight_size_tolerance), (0.4, p.track_size_tolerance)):
+                found = self._face_near(small, last, pad, tol)  # type: ignore[arg-type]
+                if found is not None:
+                    return found
         lo = max(p.min_face_px // s, 20)
         found = self._face_cascade.detectMultiScale(small, 1.1, 4, minSize=(lo, lo))
         if len(found):
             return self._largest(found, s, (0, 0))
         return None
 
+    def _face_near(
+        self,
+        small: NDArray[np.uint8],
+        last: tuple[float, float, float, float],
+        pad: float,
+        tol: float,
+    ) -> Box | None:
+        """The face in a window `pad` face widths around `last` (reduced image's pixels), its
+        size within ±`tol` of the last; full-resolution box or None."""
+        x, y, w, h = last
+        x0, y0 = int(max(x - pad * w, 0)), int(max(y - pad * w, 0))
+        x1 = int(min(x + w + pad * w, small.shape[1]))
+        y1 = int(min(y + h + pad * w, small.shape[0]))
+        lo = max(int(w * (1 - tol)), 20)
+        hi = int(w * (1 + tol)) + 1
+        if min(x1 - x0, y1 - y0) < lo:
+            return None
+        found = self._face_cascade.detectMultiScale(
+            small[y0:y1, x0:x1], 1.12, 3, minSize=(lo, lo), maxSize=(hi, hi)
+        )
+        return self._largest(found, self.params.face_scale, (x0, y0)) if len(found) else None
+
     @staticmethod
     def _largest(found: NDArray[np.int32], s: int, off: tuple[int, int]) -> Box:
         x, y, w, h = max(found.tolist(), key=lambda b: b[2] * b[3])
         return ((x + off[0]) * s, (y + off[1]) * s, w * s, h * s)
 
-    def find_eye(self, grey: NDArray[np.uint8], face: Box) -> Box | None:
-        """The designated eye's box in the face's upper half, on the side where that eye appears
-        (the patient's left eye is on the image's right: the cameras face the patient)."""
+    def _eye_region(self, grey: NDArray[np.uint8], face: Box) -> Box | None:
+        """Where in `face` the designated eye may lie (full-resolution box, clipped to the
+        image): the face's upper half, on the side where that eye appears (the patient's left
+        eye is on the image's right: the cameras face the patient). None: too small."""
         x, y, w, h = face
         left_half = self.eye == "right"
         ex0 = x if left_half else x + w // 2
@@ -292,24 +332,81 @@ class EyeTracker:
         ex0, ey0, ex1, ey1 = max(ex0, 0), max(ey0, 0), min(ex1, cols), min(ey1, rows)
         if ex1 - ex0 < 16 or ey1 - ey0 < 16:
             return None
+        return ex0, ey0, ex1 - ex0, ey1 - ey0
+
+    def _detect_eyes(
+        self,
+        grey: NDArray[np.uint8],
+        region: Box,
+        lo_px: float,
+        hi_px: float,
+        want_px: tuple[float, float],
+    ) -> Box | None:
+        """The eye cascade in `region` (full resolution) on the `eye_scale` reduced image, boxes
+        from `lo_px` to `hi_px` wide (full resolution); of several, the one nearest `want_px`."""
+        ex0, ey0, ew, eh = region
         s = self.params.eye_scale
-        roi = cv2.resize(grey[ey0:ey1, ex0:ex1], None, fx=1 / s, fy=1 / s,
-                         interpolation=cv2.INTER_AREA)
-        lo = max(int(0.14 * w / s), 12)
-        hi = int(0.4 * w / s) + 1
-        found = self._eye_cascade.detectMultiScale(roi, 1.08, 3, minSize=(lo, lo),
-                                                   maxSize=(hi, hi))
+        roi = cv2.resize(
+            grey[ey0 : ey0 + eh, ex0 : ex0 + ew],
+            None,
+            fx=1 / s,
+            fy=1 / s,
+            interpolation=cv2.INTER_AREA,
+        )
+        lo = max(int(lo_px / s), 12)
+        hi = int(hi_px / s) + 1
+        if lo > hi or min(roi.shape) < lo:
+            return None
+        found = self._eye_cascade.detectMultiScale(roi, 1.08, 3, minSize=(lo, lo), maxSize=(hi, hi))
         if not len(found):
             return None
-        # the candidate nearest where a face's eye sits (≈ 40 % down, 30 % in from its side)
-        want = np.array([(x + (0.3 if left_half else 0.7) * w), y + 0.4 * h])
         best = min(
             found.tolist(),
-            key=lambda b: float(np.hypot(*(np.array([ex0 + (b[0] + b[2] / 2) * s,
-                                                      ey0 + (b[1] + b[3] / 2) * s]) - want))),
+            key=lambda b: math.hypot(
+                ex0 + (b[0] + b[2] / 2) * s - want_px[0], ey0 + (b[1] + b[3] / 2) * s - want_px[1]
+            ),
         )
         bx, by, bw, bh = best
         return (ex0 + bx * s, ey0 + by * s, bw * s, bh * s)
+
+    def find_eye(self, grey: NDArray[np.uint8], face: Box) -> Box | None:
+        """The designated eye's box in the face's upper half, on the side where that eye appears
+        (the patient's left eye is on the image's right: the cameras face the patient)."""
+        region = self._eye_region(grey, face)
+        if region is None:
+            return None
+        x, y, w, h = face
+        # the candidate nearest where a face's eye sits (≈ 40 % down, 30 % in from its side)
+        want = (x + (0.3 if self.eye == "right" else 0.7) * w, y + 0.4 * h)
+        return self._detect_eyes(grey, region, 0.14 * w, 0.4 * w, want)
+
+    def find_eye_near(self, grey: NDArray[np.uint8], face: Box, last: Box) -> Box | None:
+        """Video mode: the eye in a window around the last eye box (`eye_track_pad` box widths
+        around it), its size within ±`track_size_tolerance` of the last, the candidate nearest
+        the last; None when none is there or the one found has left the face's eye region (the
+        caller then searches the whole region, `find_eye`)."""
+        region = self._eye_region(grey, face)
+        if region is None:
+            return None
+        p = self.params
+        x, y, w, h = last
+        pad = p.eye_track_pad * w
+        rows, cols = grey.shape
+        x0, y0 = int(max(x - pad, 0)), int(max(y - pad, 0))
+        x1, y1 = int(min(x + w + pad, cols)), int(min(y + h + pad, rows))
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        tol = p.track_size_tolerance
+        eye = self._detect_eyes(
+            grey, (x0, y0, x1 - x0, y1 - y0), w * (1 - tol), w * (1 + tol), (x + w / 2, y + h / 2)
+        )
+        if eye is None:
+            return None
+        rx, ry, rw, rh = region
+        u, v = eye[0] + eye[2] / 2, eye[1] + eye[3] / 2
+        if not (rx <= u < rx + rw and ry <= v < ry + rh):
+            return None  # wandered off the designated eye's part of the face
+        return eye
 
     def landmarks(self, centre: tuple[float, float], eye_box: Box, n: int = 24) -> Array:
         """The eye-opening outline around the iris centre: an ellipse sized from the eye box (the
@@ -327,55 +424,125 @@ class EyeTracker:
         `tool_mm`: the robot's measured tool position (robot frame) when the frame was taken;
         with `scanner` it places the scanner's body, whose depth pixels are then dropped. Without
         it (no robot feedback yet) the tracker works as it would with no scanner in view.
-        Never raises on a bad frame."""
+        The result's `face_px` is the face box this frame used (detected or held), the one to
+        give the other eye's tracker (`track_in_face`). Never raises on a bad frame.
+
+        Video mode (as OpenFace's): the face is searched near the last face first, the eye near
+        the last eye; the eye found there must still lie in the face's part for that eye."""
         problem = frame_problem(ir, depth_mm, self.camera.intrinsics.shape)
         if problem is not None:
             self.reset()
             return _lost(problem)
-        p = self.params
-        face = self.find_face(ir)
-        held = False
-        if face is not None:
-            self._face, self._face_age = face, 0
-        elif self._face is not None and self._face_age < p.occlusion_hold_frames:
-            self._face_age += 1  # face partly hidden (scanner): look for the eye where it was
-            face, held = self._face, True
-        else:
+        face, held = self._face_stage(ir)
+        if face is None:
             self.reset()
             return _lost("no face")
-        eye = self.find_eye(ir, face)
+        eye = self._find_eye(ir, face)
+        res = self._measure(ir, depth_mm, face, eye, tool_mm)
+        if held and self._eye is not None:
+            # the eye is still there: the held face follows it, and stays trusted while it does
+            fx, fy, fw, fh = face
+            ex, ey = self._eye[0] + self._eye[2] / 2, self._eye[1] + self._eye[3] / 2
+            if self._eye_centre is not None:
+                dx, dy = round(ex - self._eye_centre[0]), round(ey - self._eye_centre[1])
+                self._face = (fx + dx, fy + dy, fw, fh)
+            self._face_age = 0
+        if self._eye is not None:
+            self._eye_centre = (self._eye[0] + self._eye[2] / 2, self._eye[1] + self._eye[3] / 2)
+        return res
+
+    def track_in_face(
+        self,
+        ir: NDArray[np.uint8],
+        depth_mm: NDArray[np.uint16],
+        face_px: Box | None,
+        tool_mm: Array | None = None,
+    ) -> EyeTrack:
+        """As `track`, with the face box another tracker of this camera used on this very frame
+        (the designated eye's `EyeTrack.face_px`; None: it has no face) instead of a face
+        detection of this tracker's own. This tracker keeps only its eye's video mode."""
+        problem = frame_problem(ir, depth_mm, self.camera.intrinsics.shape)
+        if problem is not None:
+            self.reset()
+            return _lost(problem)
+        if face_px is None:
+            self.reset()
+            return _lost("no face")
+        return self._measure(ir, depth_mm, face_px, self._find_eye(ir, face_px), tool_mm)
+
+    def _face_stage(self, ir: NDArray[np.uint8]) -> tuple[Box | None, bool]:
+        """This frame's face box and whether it is held: detected (near the last one first), or
+        the last one while the face is hidden (scanner) for up to `occlusion_hold_frames`."""
+        face = self.find_face(ir)
+        if face is not None:
+            self._face, self._face_age = face, 0
+            return face, False
+        if self._face is not None and self._face_age < self.params.occlusion_hold_frames:
+            self._face_age += 1  # face partly hidden (scanner): look for the eye where it was
+            return self._face, True
+        return None, False
+
+    def _find_eye(self, ir: NDArray[np.uint8], face: Box) -> Box | None:
+        """The eye in `face`: near the last eye first (video mode), else in all its region."""
+        eye = None if self._eye is None else self.find_eye_near(ir, face, self._eye)
+        return self.find_eye(ir, face) if eye is None else eye
+
+    def _measure(
+        self,
+        ir: NDArray[np.uint8],
+        depth_mm: NDArray[np.uint16],
+        face: Box,
+        eye: Box | None,
+        tool_mm: Array | None,
+    ) -> EyeTrack:
+        """The eye box found in `face` (None: none) → its position or lost. Sets `_eye` (the
+        video mode's last eye) to it when its iris is found, else None."""
+        p = self.params
+        self._eye = None
         if eye is None:
             return _lost("eye not found", face_px=face)
         iris = iris_centre_px(ir, eye)
         if iris is None or iris[2] < p.min_iris_contrast_dn:
             return _lost("no iris in the eye box", face_px=face, eye_px=eye)
+        self._eye = eye
         centre = (iris[0], iris[1])
-        if held:
-            # the eye is still there: the held face follows it, and stays trusted while it does
-            fx, fy, fw, fh = face
-            ex, ey = eye[0] + eye[2] / 2, eye[1] + eye[3] / 2
-            if self._eye_centre is not None:
-                dx, dy = round(ex - self._eye_centre[0]), round(ey - self._eye_centre[1])
-                self._face = (fx + dx, fy + dy, fw, fh)
-            self._face_age = 0
-        self._eye_centre = (eye[0] + eye[2] / 2, eye[1] + eye[3] / 2)
         poly = self.landmarks(centre, eye)
         scanner = self.scanner_bounds_mm(tool_mm)
         if scanner is not None and self._on_scanner(depth_mm, centre, scanner):
             # the darkest blob in the eye box is the scanner's matte housing at its edge, not an
             # iris: the landmarks around it would measure the face beside the scanner, mm off
-            return _lost("the iris lies on the scanner", face_px=face, eye_px=eye,
-                         centre_px=centre, landmarks_px=poly)
-        d = landmark_mean_mm(self.camera, depth_mm, poly, self.depth_unit_mm,
-                             p.depth_outlier_mm, p.min_valid_fraction, scanner,
-                             p.min_visible_fraction)
+            return _lost(
+                "the iris lies on the scanner",
+                face_px=face,
+                eye_px=eye,
+                centre_px=centre,
+                landmarks_px=poly,
+            )
+        d = landmark_mean_mm(
+            self.camera,
+            depth_mm,
+            poly,
+            self.depth_unit_mm,
+            p.depth_outlier_mm,
+            p.min_valid_fraction,
+            scanner,
+            p.min_visible_fraction,
+        )
         if d.position_mm is None:
-            return _lost(d.reason, face_px=face, eye_px=eye, centre_px=centre, landmarks_px=poly,
-                         depth_pixels=d.pixels)
+            return _lost(
+                d.reason,
+                face_px=face,
+                eye_px=eye,
+                centre_px=centre,
+                landmarks_px=poly,
+                depth_pixels=d.pixels,
+            )
         return EyeTrack("found", d.position_mm, "", face, eye, centre, poly, d.pixels)
 
     def _on_scanner(
-        self, depth_mm: NDArray[np.uint16], centre_px: tuple[float, float],
+        self,
+        depth_mm: NDArray[np.uint16],
+        centre_px: tuple[float, float],
         scanner_mm: tuple[Array, Array],
     ) -> bool:
         """Whether the depth pixel under the iris centre lies inside the scanner's box."""
