@@ -323,13 +323,16 @@ def test_the_eye_camera_blurs_a_moving_head_over_its_exposure() -> None:
         return HEAD + np.array([0.0, 200.0, 0.0]) * tau
 
     still = renderer().render(HEAD)
-    for frame in (renderer().render_exposure(lambda tau: HEAD, 0.0, 0.01),
-                  renderer().render_exposure(moving, 0.0, 0.0)):
+    for frame in (
+        renderer().render_exposure(lambda tau: HEAD, 0.0, 0.01),
+        renderer().render_exposure(moving, 0.0, 0.0),
+    ):
         assert np.array_equal(frame.ir, still.ir) and np.array_equal(frame.depth_mm, still.depth_mm)
     blurred = renderer().render_exposure(moving, 0.0, 0.01)
     apex = _apex("left")
     u, v = cam.project(apex[None])[0][0]
     win = (slice(int(v) - 20, int(v) + 20), slice(int(u) - 40, int(u) + 40))
+
     def sharpness(img: np.ndarray) -> float:  # the texture's fine detail along the rows
         return float(np.mean(np.diff(img[win].astype(float), 2, axis=1) ** 2))
 
@@ -371,3 +374,93 @@ def test_the_projector_dots_sit_where_the_parallax_puts_them() -> None:
     assert c_far / c_near == pytest.approx((400.0 / 500.0) ** 2, rel=0.15)
     _, c_off = dots(400.0, 0.0)
     assert c_off < 0.2 * c_near  # (measured: 0.12, the wall's own fine texture)
+
+
+# ------------------------------------------------------------------ one face, both eyes; video mode
+def _other(side: str) -> str:
+    return "right" if side == "left" else "left"
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_the_other_eye_is_found_in_the_designated_trackers_face(side: str) -> None:
+    """The daemon tracks both eyes per camera with one face detection: the other eye's tracker
+    searches the face the designated tracker used. On a first frame (no video-mode history) that
+    is the face the other tracker would detect itself, so the estimate is the same; it is the
+    other eye, not the designated one; no face given, no eye."""
+    cam, renderer, tracker = _setup(side)
+    other = EyeTracker(cam, _other(side))  # type: ignore[arg-type]
+    alone = EyeTracker(cam, _other(side))  # type: ignore[arg-type]
+    f = renderer.render(HEAD)
+    res = tracker.track(f.ir, f.depth_mm)
+    assert res.status == "found" and res.face_px is not None
+    shared = other.track_in_face(f.ir, f.depth_mm, res.face_px)
+    own = alone.track(f.ir, f.depth_mm)
+    assert shared.status == "found" and own.status == "found", (shared.reason, own.reason)
+    assert shared.face_px == own.face_px == res.face_px and shared.eye_px == own.eye_px
+    assert np.array_equal(shared.position_mm, own.position_mm)
+    # the other eye seen across the face: its iris is found less well (measured ≤ 1.3 mm here)
+    assert np.linalg.norm(shared.position_mm - _apex(_other(side))) <= 2.0
+    assert np.linalg.norm(shared.position_mm - _apex(side)) >= 50.0
+    lost = other.track_in_face(f.ir, f.depth_mm, None)
+    assert lost.status == "lost" and lost.reason == "no face" and lost.position_mm is None
+
+
+def test_video_mode_searches_the_eye_near_the_last_and_falls_back_after_a_jump() -> None:
+    """Along a slow drift the eye is found near the last eye box, its size within ±25 % of the
+    last; a jump of the head beyond that window (40 mm, ≈ 1.1 eye boxes) finds nothing there,
+    and the search of the face's whole eye region finds the eye again."""
+    _, renderer, tracker = _setup("left")
+    tol = tracker.params.track_size_tolerance
+    last = None
+    for k in range(4):
+        head = HEAD + np.array([0.0, 2.0 * k, 1.0 * k])
+        f = renderer.render(head)
+        res = tracker.track(f.ir, f.depth_mm)
+        assert res.status == "found", res.reason
+        assert np.linalg.norm(res.position_mm - _apex("left", head)) <= 1.5
+        if last is not None:
+            near = tracker.find_eye_near(f.ir, res.face_px, last)
+            assert near == res.eye_px  # what the tracker took: the near search's eye
+            assert (1 - tol) * last[2] <= res.eye_px[2] <= (1 + tol) * last[2] + 2
+        last = res.eye_px
+    head = HEAD + np.array([0.0, 6.0 + 40.0, 3.0])
+    f = renderer.render(head)
+    res = tracker.track(f.ir, f.depth_mm)
+    assert res.status == "found", res.reason
+    assert tracker.find_eye_near(f.ir, res.face_px, last) is None  # gone from the window
+    assert np.linalg.norm(res.position_mm - _apex("left", head)) <= 1.5
+
+
+def test_the_search_near_the_last_eye_never_takes_the_other_eye() -> None:
+    """Were the last eye box the other eye's (a jump of an IPD between two frames), the search
+    near it finds that eye, outside the designated eye's half of the face: it is refused."""
+    cam, renderer, tracker = _setup("left")
+    other = EyeTracker(cam, "right")
+    f = renderer.render(HEAD)
+    res = tracker.track(f.ir, f.depth_mm)
+    wrong = other.track_in_face(f.ir, f.depth_mm, res.face_px)
+    assert res.status == "found" and wrong.status == "found"
+
+    def centre(box: tuple[int, int, int, int]) -> np.ndarray:
+        return np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
+
+    # the cascade does find that eye there (for the tracker whose eye it is)
+    there = other.find_eye_near(f.ir, res.face_px, wrong.eye_px)
+    assert there is not None and np.linalg.norm(centre(there) - centre(wrong.eye_px)) < 6
+    assert tracker.find_eye_near(f.ir, res.face_px, wrong.eye_px) is None
+    mine = tracker.find_eye_near(f.ir, res.face_px, res.eye_px)
+    assert mine is not None and np.linalg.norm(centre(mine) - centre(res.eye_px)) < 6
+
+
+def test_a_head_that_leaves_is_lost_on_its_first_frame_and_its_face_after_the_hold() -> None:
+    """Tracked, then gone: no frame without the head reports an eye (the video-mode searches
+    near the last face and eye find nothing); once the held face is spent it is "no face"."""
+    _, renderer, tracker = _setup("left")
+    f = renderer.render(HEAD)
+    assert tracker.track(f.ir, f.depth_mm).status == "found"
+    gone = renderer.render(None)
+    reasons = [tracker.track(gone.ir, gone.depth_mm) for _ in range(12)]
+    assert all(r.status == "lost" and r.position_mm is None for r in reasons)
+    hold = tracker.params.occlusion_hold_frames
+    assert [r.reason for r in reasons[:hold]] == ["eye not found"] * hold
+    assert reasons[hold].reason == "no face"

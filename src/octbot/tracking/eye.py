@@ -16,12 +16,21 @@ time), which leaves:
 We take the last: Haar frontal-face, then the Haar eye cascade inside the designated half of the
 face, then a sub-pixel iris centre (the minimum of the eye region smoothed at the iris's scale);
 the landmarks are the eye-opening ellipse around it, scaled from the eye's detected size. Haar is
-slow on a full 848 × 480 frame (≈100 ms), so it runs on a 4× reduced image and, in video tracking
-mode (as OpenFace's), only in a window around the last face at ±25 % of its size. When the face
-detector fails because the scanner covers part of the face, the eye is still searched where the
-last face put it (for `occlusion_hold_frames` frames, and for as long as the eye is found there,
-the held face box following the eye): partial occlusion is tolerated, a face that is gone is
-"lost".
+slow on a full 848 × 480 frame (30–45 ms on one core: `octbot bench eye`'s baseline), so it runs
+on a 4× reduced image and, in video tracking mode (as OpenFace's), only in a window around the
+last face at ±25 % of its size (a tight window at ±10 % first), and the eye in a window around the
+last eye at ±25 % of its size (the whole of the face's eye region when that finds nothing). When
+the face detector fails because the scanner covers part of the face, the eye is still searched
+where the last face put it (for `occlusion_hold_frames` frames, and for as long as the eye is
+found there, the held face box following the eye): partial occlusion is tolerated, a face that is
+gone is "lost".
+
+One face, two eyes. The daemon tracks both eyes in each camera (the controller's stand-off uses
+the nearest cornea of both): the designated eye's tracker detects the face (`track`), the other
+eye's tracker searches its eye in that face box (`track_in_face`), so a frame costs one face
+detection. Measured (`octbot bench eye`, one core): both eyes of both cameras at ≈ 90–105 frame
+pairs/s, where two trackers each with its own face detection and the whole-region eye search
+gave ≈ 38.
 
 The scanner in front of the eye. The depth statistic's median-based outlier rejection keeps the
 eye only while the eye holds most of the landmark polygon: when the scanner covers more than half
@@ -68,14 +77,16 @@ class EyeTrackerParams:
     track_size_tolerance: float = 0.25  # video mode: face (and eye) size within ±25 % of the last
     occlusion_hold_frames: int = 10  # frames the last face box is trusted when the face is hidden
     # video mode: the eye is searched first within this many eye-box widths around the last eye
-    # box (a head at 100 mm/s moves ≈ 3.3 mm per frame at 30 fps, a tenth of the ≈ 35 mm box;
-    # the other eye's box, 63 mm away, cannot fit in: its near edge lies ≈ 1.3 widths off)
+    # box, its size within ±`track_size_tolerance` of the last. Between two frames of the D415's
+    # 19 fps ([sim.eye_camera] fps) the rig's fastest head motion (the stage's 150 mm/s steps,
+    # [sim.motion] step_speed_mm_s) moves the eye ≈ 8 mm, 0.22 of the ≈ 35 mm box: a box 25 %
+    # larger still fits in. The other eye (63 mm away) fits in only after a jump of ≈ 50–75 mm
+    # in one frame; a box found outside the designated eye's half of the face is refused
     eye_track_pad: float = 0.4
     # video mode: the face is searched first in a tight window (this many face widths around the
-    # last face, its size within ±`tight_size_tolerance`): between two frames of the D415's 19 fps
-    # the rig's fastest head motion (the stage's 150 mm/s steps, [sim] step_speed_mm_s) moves the
-    # ≈ 150 mm face ≈ 8 mm, 0.05 of its width, and its size by 2 % at 0.4 m. Measured: a third of
-    # the cost of the wider search, which runs when the tight one finds nothing
+    # last face, its size within ±`tight_size_tolerance`): the same 8 mm are 0.05 of the
+    # ≈ 150 mm face, and its size changes by 2 % at 0.4 m. Measured: a third of the cost of the
+    # wider search (±0.4 widths, ±`track_size_tolerance`), which runs when this finds nothing
     tight_pad: float = 0.1
     tight_size_tolerance: float = 0.1
     min_iris_contrast_dn: float = 12.0  # iris darker than the eye's surroundings by this much
