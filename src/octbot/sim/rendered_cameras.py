@@ -13,9 +13,10 @@ processing time is theirs (slept in virtual time by the tracker task; spent on t
 
 Rendering. In virtual time a frame is rendered inline, at its mid-exposure (deterministic). On the
 real clock the world is read at mid-exposure on the event loop's thread and the frame rendered on
-the camera's own worker thread: a render costs 25–80 ms of CPU (the pupil cameras at 230 + 140 fps
-would want ≈ 14 cores of this machine), so a rendered camera on the real clock delivers what the
-machine renders in time, and its frame clock skips the rest, counted as dropped frames.
+the render thread (one for all cameras, at the lowest priority): a render costs 25–80 ms of CPU
+(the pupil cameras at 230 + 140 fps would want ≈ 14 cores of this machine), so a rendered camera
+on the real clock delivers what the machine renders in time, and its frame clock skips the rest,
+counted as dropped frames.
 """
 
 from __future__ import annotations
@@ -71,6 +72,21 @@ def _lowest_priority() -> None:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RENDER_NICE)
 
 
+# One render thread for all the rendered cameras of the process, not one per camera: each thread
+# that renders takes the GIL between its numpy and OpenCV calls, and with four of them contending
+# the control loop's thread waited for the GIL often enough to miss 112–168 of ≈ 4880 cycles in
+# 20 s of `bench loop` on the image rig (this 2-core VM, 2026-12-15); with one, 2–13. The cameras
+# then share one thread's renders: each delivers a few frames a second on this machine.
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _render_pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(1, thread_name_prefix="render", initializer=_lowest_priority)
+    return _POOL
+
+
 class RenderedCamera(SimDevice):
     """A frame clock, a renderer (`capture`) and the host's small buffer of delivered frames."""
 
@@ -91,7 +107,6 @@ class RenderedCamera(SimDevice):
         self._ready = asyncio.Event()
         self._producer: asyncio.Future[None] | None = None
         self._error: BaseException | None = None
-        self._pool: ThreadPoolExecutor | None = None
 
     def prepare(self, t_s: float) -> Callable[[], Rendered]:
         """Read the world for the frame exposed about `t_s` (on the event loop's thread, under
@@ -112,9 +127,6 @@ class RenderedCamera(SimDevice):
             self._producer.cancel()
             await asyncio.gather(self._producer, return_exceptions=True)
             self._producer = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
         await super().close()
 
     def _start(self) -> None:
@@ -122,15 +134,12 @@ class RenderedCamera(SimDevice):
             self._producer = asyncio.ensure_future(self._produce())
 
     async def _render(self, t_mid: float) -> Rendered:
-        """In virtual time inline (deterministic); on the real clock on the camera's own worker
-        thread, so that the event loop (robot feedback, the console) is never blocked by it."""
+        """In virtual time inline (deterministic); on the real clock on the render thread, so
+        that the event loop (robot feedback, the console) is never blocked by it."""
         job = self.prepare(t_mid)
         if self.clock.virtual:
             return job()
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"render-{self.name}",
-                                            initializer=_lowest_priority)
-        return await asyncio.get_running_loop().run_in_executor(self._pool, job)
+        return await asyncio.get_running_loop().run_in_executor(_render_pool(), job)
 
     async def _produce(self) -> None:
         loop = asyncio.get_running_loop()
