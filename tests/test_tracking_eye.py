@@ -407,8 +407,9 @@ def test_the_other_eye_is_found_in_the_designated_trackers_face(side: str) -> No
 
 def test_video_mode_searches_the_eye_near_the_last_and_falls_back_after_a_jump() -> None:
     """Along a slow drift the eye is found near the last eye box, its size within ±25 % of the
-    last; a jump of the head beyond that window (40 mm, ≈ 1.1 eye boxes) finds nothing there,
-    and the search of the face's whole eye region finds the eye again."""
+    last; a jump of the head beyond that window (70 mm, ≈ 2 eye boxes, beyond the
+    `eye_track_pad` of 0.8 box widths) finds nothing there, and the search of the face's whole
+    eye region finds the eye again."""
     _, renderer, tracker = _setup("left")
     tol = tracker.params.track_size_tolerance
     last = None
@@ -423,7 +424,7 @@ def test_video_mode_searches_the_eye_near_the_last_and_falls_back_after_a_jump()
             assert near == res.eye_px  # what the tracker took: the near search's eye
             assert (1 - tol) * last[2] <= res.eye_px[2] <= (1 + tol) * last[2] + 2
         last = res.eye_px
-    head = HEAD + np.array([0.0, 6.0 + 40.0, 3.0])
+    head = HEAD + np.array([0.0, 6.0 + 70.0, 3.0])
     f = renderer.render(head)
     res = tracker.track(f.ir, f.depth_mm)
     assert res.status == "found", res.reason

@@ -79,10 +79,13 @@ class EyeTrackerParams:
     # video mode: the eye is searched first within this many eye-box widths around the last eye
     # box, its size within ±`track_size_tolerance` of the last. Between two frames of the D415's
     # 19 fps ([sim.eye_camera] fps) the rig's fastest head motion (the stage's 150 mm/s steps,
-    # [sim.motion] step_speed_mm_s) moves the eye ≈ 8 mm, 0.22 of the ≈ 35 mm box: a box 25 %
-    # larger still fits in. The other eye (63 mm away) fits in only after a jump of ≈ 50–75 mm
-    # in one frame; a box found outside the designated eye's half of the face is refused
-    eye_track_pad: float = 0.4
+    # [sim.motion] step_speed_mm_s) moves the eye ≈ 8 mm, 0.22 of the ≈ 35 mm box, so 0.4 would
+    # do for the motion; but in so tight a window the Haar detector settles on other boxes, and
+    # Table I's lateral precision came out 25 % worse (seeds 1–3: 68–77 µm against 57–62 for the
+    # full search); 0.8 measured 57–62 again, at 82–84 frame pairs/s of `bench eye` against
+    # 97–98 for 0.4 (2026-12-15). The other eye (63 mm away) lies beyond the window's edge; a
+    # box found outside the designated eye's half of the face is refused anyway
+    eye_track_pad: float = 0.8
     # video mode: the face is searched first in a tight window (this many face widths around the
     # last face, its size within ±`tight_size_tolerance`): the same 8 mm are 0.05 of the
     # ≈ 150 mm face, and its size changes by 2 % at 0.4 m. Measured: a third of the cost of the
