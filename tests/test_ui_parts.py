@@ -166,6 +166,16 @@ def test_health_table_lists_devices_and_escapes_their_errors() -> None:
     assert "&lt;cut&gt;" in html and "<cut>" not in html
 
 
+def test_health_shows_a_cameras_dropped_and_late_frames() -> None:
+    import dataclasses
+
+    snap = _snapshot()
+    cam = DeviceRow("eye_camera_left", 50, 0, 9.9, "up", None, 0.05, dropped=7, late=2)
+    html = health_html(dataclasses.replace(snap, devices=[*snap.devices, cam]), {})
+    assert "7 frames dropped, 2 late" in html
+    assert "frames dropped" not in health_html(snap, {})  # devices without frames: errors only
+
+
 def test_health_shows_planner_fallbacks_and_a_held_approach() -> None:
     import dataclasses
 

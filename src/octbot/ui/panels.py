@@ -94,6 +94,13 @@ class RateMeter:
                 self._last[r.name] = (t_s, r.samples)
 
 
+def _drops(d: DeviceRow) -> str:
+    """Errors, and a camera's frames dropped (never delivered) and skipped as late."""
+    if not (d.dropped or d.late):
+        return str(d.errors)
+    return f"{d.errors} · {d.dropped} frames dropped, {d.late} late"
+
+
 def health_html(snap: Snapshot, rates: dict[str, float]) -> str:
     rows = []
     for d in snap.devices:
@@ -104,7 +111,7 @@ def health_html(snap: Snapshot, rates: dict[str, float]) -> str:
             f"<tr><td>{html.escape(d.name)}</td>"
             f'<td style="color:{link_css};font-weight:700">{html.escape(d.link)}</td>'
             f"<td>{_fmt(rates.get(d.name))}</td><td>{_fmt(d.latency_s, 1e3)}</td>"
-            f'<td>{_fmt(age, 1e3, 0)}</td><td title="{err}">{d.errors}</td></tr>'
+            f'<td>{_fmt(age, 1e3, 0)}</td><td title="{err}">{_drops(d)}</td></tr>'
         )
     table = (
         '<table data-testid="octbot-health" style="width:100%;font-size:0.85em;'

@@ -43,6 +43,8 @@ class DeviceRow:
     link: str
     last_error: str | None
     latency_s: float | None  # receipt minus capture of its latest sample, where it has one
+    dropped: int = 0  # a camera's frames never delivered, and those skipped as late
+    late: int = 0
 
 
 @dataclass(frozen=True)
@@ -147,6 +149,8 @@ def take(daemon: Daemon, control_seq: int, faults_seen: int) -> Snapshot:
                 h.link,
                 h.last_error,
                 _latency(daemon, h.name),
+                h.dropped,
+                h.late,
             )
             for h in list(state.health.values())
         ],
