@@ -71,7 +71,34 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
     return np.linspace(-1.0, 1.0, points)
 
 
-TAPS = 4  # cubic convolution (Keys 1981, a = −1/2)
+# The resampler: an 8-tap Kaiser-windowed sinc onto a 4096-point linear-k grid.
+#
+# Why (measured, /tmp protocol in tests/test_oct_psf.py and `psf.spur_table`): interpolating the
+# raw samples (2752, spanning the window's 2·7.4 mm of depth period) onto M linear-k points leaves
+# images of each fringe at raw frequency 1 − f; on the M grid they land at z + (M − 2752)·pixel
+# (and, chirped by the k-nonlinearity, ±≈1.2 mm about it). With M = 3072 that is z + 1.72 mm,
+# inside the window; Keys' cubic (4 taps) leaves them at −11 dB (linear k) / −25 dB (the
+# configured k) re the mirror, and its passband costs 5.1 dB at 7.1 mm (the roll-off error of
+# the issue). With M = 4096 they land at z + 7.23 mm, outside the window for z > 0.2 mm, so the
+# kernel needs no sharp stopband — only a flat passband to f = 0.5 and a stopband above f ≈ 0.9
+# (the images of shallow mirrors): 8 Kaiser-sinc taps with cutoff 0.7 cycles/sample, β = 6.
+# Worst spur, mirror at 10 depths 0.3–7.1 mm, outside ±PSF_EXCLUSION_PX of the peak (noise-free
+# simulation), and the extra loss at 7.1 mm vs no interpolation:
+#   M=3072 keys4      −11 dB (lin k) / −25 dB (cfg k)   −5.3 dB
+#   M=3072 sinc8 fc.5 −19 / −26                          −4.6 dB
+#   M=3072 sinc16 fc.5 −66 / −28 (cfg: −71 to 6.34 mm)   −3.5 dB
+#   M=2752 keys4      −75 / −19                          −5.1 dB (cfg k); 0 (lin: no interp.)
+#   M=4096 keys4      −48 / −25 (cfg: −57 to 6.34 mm)    −5.1 dB
+#   M=4096 sinc8 fc.7 −71 / −24 (cfg: ≤ −74 to 6.2 mm)   +0.2 dB   ← chosen
+# With the configured k (local sample spacing +8 % at the sweep's end) a fringe deeper than
+# ≈6.2 mm has local frequencies within 0.5 ± 0.05 cycles/sample, whose images lie next to
+# them in frequency and land near 14.8 mm − z ± 1.2 mm, i.e. inside the window: no interpolator
+# separates them (beyond 6.85 mm the raw data is itself aliased there); that is the raw
+# sampling's limit, not the resampler's. Cost per 512-A-scan B-scan: see `Processor` below.
+TAPS = 8
+KAISER_CUTOFF = 0.7  # cycles per raw sample: −0.1 dB at 0.5, stopband above ≈0.9
+KAISER_BETA = 6.0
+RESAMPLERS = ("sinc8", "keys4")  # keys4: the previous kernel, kept for the measurements
 
 
 def _keys(t: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -84,13 +111,29 @@ def _keys(t: NDArray[np.float64]) -> NDArray[np.float64]:
     )
 
 
+def kaiser_sinc(t: NDArray[np.float64], taps: int = TAPS, cutoff: float = KAISER_CUTOFF,
+                beta: float = KAISER_BETA) -> NDArray[np.float64]:
+    """Windowed-sinc interpolation kernel (J. F. Kaiser's window, e.g. Oppenheim & Schafer,
+    Discrete-Time Signal Processing, 3rd ed., §7.5.3): low-pass at `cutoff` cycles per sample,
+    windowed over ±taps/2 samples."""
+    half = taps / 2
+    arg = np.clip(1.0 - (np.asarray(t) / half) ** 2, 0.0, 1.0)
+    return 2 * cutoff * np.sinc(2 * cutoff * t) * np.i0(beta * np.sqrt(arg)) / np.i0(beta)
+
+
 def resampling_table(
-    coeffs: tuple[float, ...], samples: int, points: int
+    coeffs: tuple[float, ...], samples: int, points: int, resampler: str = "sinc8"
 ) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
-    """For each linear-k point j, the first raw sample i_j and the TAPS weights w_jt with
-    value_j = Σ_t w_jt·raw[i_j + t]: cubic convolution in the raw sample index. Linear
-    interpolation would leave images of the deep fringes (≈0.4 cycles/sample at 6 mm) 20 dB above
-    the noise around a specular reflex; the cubic kernel suppresses them, for two more loads."""
+    """For each linear-k point j, the first raw sample i_j and the taps' weights w_jt with
+    value_j = Σ_t w_jt·raw[i_j + t] (taps = the kernel's length; see the comment above TAPS for
+    why this kernel and FFT length). Each row is normalized to unit DC gain (exact at the ends,
+    where the taps are clipped)."""
+    if resampler == "sinc8":
+        taps, kernel = TAPS, kaiser_sinc
+    elif resampler == "keys4":
+        taps, kernel = 4, _keys
+    else:
+        raise ValueError(f"unknown resampler {resampler!r} ({', '.join(RESAMPLERS)})")
     kappa = kappa_of_raw(coeffs, samples)
     if not np.all(np.diff(kappa) > 0):
         raise ValueError(
@@ -98,10 +141,10 @@ def resampling_table(
             "recalibrate (octbot calibrate oct)"
         )
     pos = np.interp(linear_kappa(points), kappa, np.arange(samples, dtype=float))
-    idx = np.clip(np.floor(pos).astype(np.int64) - 1, 0, samples - TAPS)
-    offsets = pos[:, None] - (idx[:, None] + np.arange(TAPS)[None, :])
-    weights = _keys(offsets)
-    weights /= weights.sum(axis=1, keepdims=True)  # exact at the ends, where taps are clipped
+    idx = np.clip(np.floor(pos).astype(np.int64) - (taps // 2 - 1), 0, samples - taps)
+    offsets = pos[:, None] - (idx[:, None] + np.arange(taps)[None, :])
+    weights = kernel(offsets)
+    weights /= weights.sum(axis=1, keepdims=True)
     return idx.astype(np.int32), weights
 
 
@@ -152,14 +195,16 @@ def u8_to_db(value: NDArray | float, cfg: OctConfig) -> NDArray | float:
 
 
 def theoretical_psf(cfg: OctConfig, oversample: int = 16) -> tuple[NDArray, float]:
-    """The ideal axial point-spread |X(z)|² of this source and window (perfect k-linearization, no
-    dispersion, no noise), sampled at pixel/oversample, and its FWHM in µm (air-equivalent)."""
+    """The ideal axial point-spread |X(z)| (amplitude) of this source and window (perfect
+    k-linearization, no dispersion, no noise), sampled at pixel/oversample, and its FWHM in µm
+    (air-equivalent): the FWHM of |X|, the usual axial-resolution figure (that of |X|² is
+    √2-ish narrower: 8.3 vs 11.6 µm for this Hann-windowed source)."""
     m = cfg.fft_length
     kappa = linear_kappa(m)
     dk_rel = kappa * cfg.sweep_k_span_per_mm / 2  # k − k_c
     source = np.exp(-4 * math.log(2) * (dk_rel / cfg.source_fwhm_k_per_mm) ** 2)
     spectrum = source * window_values(cfg.window, m)
-    psf = np.abs(np.fft.fft(spectrum, m * oversample)) ** 2
+    psf = np.abs(np.fft.fft(spectrum, m * oversample))
     psf = np.fft.fftshift(psf)
     step_um = pixel_mm(cfg) * 1e3 / oversample
     return psf / psf.max(), fwhm(psf) * step_um
@@ -236,7 +281,7 @@ class RollingBackground:
 
 # ------------------------------------------------------------------------------------- kernels
 def _prepare_numpy(raw, r0, r1, idx, coef, d, out):  # type: ignore[no-untyped-def]
-    # coef: (TAPS, points) complex64
+    # coef: (taps, points) complex64
     block = raw[r0:r1].astype(np.float32)
     np.multiply(block[:, idx], coef[0], out=out)
     for t in range(1, coef.shape[0]):
@@ -254,21 +299,22 @@ if HAVE_NUMBA:
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
     def _prepare_numba(raw, r0, r1, idx, cf, dr, di, out_f):  # type: ignore[no-untyped-def]
-        # cf: (2·TAPS, points) float32 = re, im of each tap's coefficient; out_f: float32 view of
+        # cf: (2·taps, points) float32 = re, im of each tap's coefficient; out_f: float32 view of
         # the complex64 output (rows, 2·points), interleaved re, im
         points = idx.shape[0]
+        taps = cf.shape[0] // 2
         for r in range(r1 - r0):
             row = raw[r0 + r]
             for j in range(points):
                 i = idx[j]
-                a0 = np.float32(row[i])
-                a1 = np.float32(row[i + 1])
-                a2 = np.float32(row[i + 2])
-                a3 = np.float32(row[i + 3])
-                out_f[r, 2 * j] = (a0 * cf[0, j] + a1 * cf[2, j] + a2 * cf[4, j]
-                                   + a3 * cf[6, j] + dr[j])
-                out_f[r, 2 * j + 1] = (a0 * cf[1, j] + a1 * cf[3, j] + a2 * cf[5, j]
-                                       + a3 * cf[7, j] + di[j])
+                acc_r = dr[j]
+                acc_i = di[j]
+                for t in range(taps):
+                    a = np.float32(row[i + t])
+                    acc_r += a * cf[2 * t, j]
+                    acc_i += a * cf[2 * t + 1, j]
+                out_f[r, 2 * j] = acc_r
+                out_f[r, 2 * j + 1] = acc_i
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
     def _log_u8_numba(spec_f, pixels, lut, out, scratch):  # type: ignore[no-untyped-def]
@@ -286,27 +332,33 @@ if HAVE_NUMBA:
     def _prepare_t_numba(raw, r0, rows, idx, cf, dr, di, raw_t, spec_t):  # type: ignore[no-untyped-def]
         # The B-scan path, vectorized across A-scans instead of along k (LLVM does not emit gathers
         # for the k-direction lookups): transpose the block's rows into raw_t (samples, rows), then
-        # each linear-k point j is TAPS contiguous row-vectors times scalars. spec_t: float32 view
-        # (points, 2·rows) of complex64 (points, rows).
+        # each linear-k point j is `taps` contiguous row-vectors times scalars, accumulated in
+        # the output row (2·rows floats, in L1). spec_t: float32 view (points, 2·rows) of
+        # complex64 (points, rows).
         n_s = raw.shape[1]
+        taps = cf.shape[0] // 2
         for s in range(n_s):
             dst = raw_t[s]
             for r in range(rows):
                 dst[r] = np.float32(raw[r0 + r, s])
         for j in range(idx.shape[0]):
             i = idx[j]
-            a0 = raw_t[i]
-            a1 = raw_t[i + 1]
-            a2 = raw_t[i + 2]
-            a3 = raw_t[i + 3]
-            c0r, c0i, c1r, c1i = cf[0, j], cf[1, j], cf[2, j], cf[3, j]
-            c2r, c2i, c3r, c3i = cf[4, j], cf[5, j], cf[6, j], cf[7, j]
             o = spec_t[j]
+            a = raw_t[i]
+            cr = cf[0, j]
+            ci = cf[1, j]
             br = dr[j]
             bi = di[j]
             for r in range(rows):
-                o[2 * r] = a0[r] * c0r + a1[r] * c1r + a2[r] * c2r + a3[r] * c3r + br
-                o[2 * r + 1] = a0[r] * c0i + a1[r] * c1i + a2[r] * c2i + a3[r] * c3i + bi
+                o[2 * r] = a[r] * cr + br
+                o[2 * r + 1] = a[r] * ci + bi
+            for t in range(1, taps):
+                a = raw_t[i + t]
+                cr = cf[2 * t, j]
+                ci = cf[2 * t + 1, j]
+                for r in range(rows):
+                    o[2 * r] += a[r] * cr
+                    o[2 * r + 1] += a[r] * ci
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
     def _log_u8_t_numba(spec_t, rows, pixels, lut, out, r0, scratch):  # type: ignore[no-untyped-def]
@@ -336,8 +388,10 @@ class Processor:
         klin_coeffs: tuple[float, ...] | None = None,
         dispersion_rad: tuple[float, float] | None = None,
         use_numba: bool | None = None,
+        resampler: str = "sinc8",
     ) -> None:
         self.cfg = cfg
+        self.resampler = resampler
         self.samples = cfg.samples_per_ascan
         self.points = cfg.fft_length
         self.pixels = cfg.depth_pixels
@@ -363,15 +417,17 @@ class Processor:
         """Rebuild the fused gather table (cheap: O(fft_length))."""
         self.klin_coeffs = tuple(float(c) for c in klin_coeffs)
         self.dispersion_rad = (float(dispersion_rad[0]), float(dispersion_rad[1]))
-        idx, weights = resampling_table(self.klin_coeffs, self.samples, self.points)
+        idx, weights = resampling_table(self.klin_coeffs, self.samples, self.points,
+                                        self.resampler)
+        taps = weights.shape[1]
         w = window_values(self.cfg.window, self.points)
         phase = dispersion_phase(*self.dispersion_rad, self.points)
         c = w * np.exp(-1j * phase) / w.sum()
         self._idx = idx
-        self._weights = weights  # (points, TAPS)
+        self._weights = weights  # (points, taps)
         self._c = c
-        self._coef = (weights.T * c[None, :]).astype(np.complex64)  # (TAPS, points)
-        parts = np.empty((2 * TAPS, self.points), dtype=np.float32)
+        self._coef = (weights.T * c[None, :]).astype(np.complex64)  # (taps, points)
+        parts = np.empty((2 * taps, self.points), dtype=np.float32)
         parts[0::2] = self._coef.real
         parts[1::2] = self._coef.imag
         self._parts = parts
@@ -390,7 +446,7 @@ class Processor:
 
     def _background_term(self, bg: NDArray[np.float64]) -> NDArray[np.complex64]:
         """−(resampled background)·window·e^{−iφ}/Σw: the constant term of the fused gather."""
-        taps = self._idx[:, None] + np.arange(TAPS)[None, :]
+        taps = self._idx[:, None] + np.arange(self._weights.shape[1])[None, :]
         bg_lin = (self._weights * bg[taps]).sum(axis=1)
         d = (-bg_lin * self._c).astype(np.complex64)
         self._d_parts = (np.ascontiguousarray(d.real), np.ascontiguousarray(d.imag))

@@ -1,0 +1,48 @@
+"""The resampler leaves no ghost: a mirror anywhere in the window shows nothing above −60 dB
+(re its peak) outside its own PSF region (±psf.PSF_EXCLUSION_PX); and the PSF figures."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from octbot.oct import config as oct_config
+from octbot.oct import processing as P
+from octbot.oct import psf
+
+CFG = oct_config.default()
+LINEAR_K = dataclasses.replace(CFG, klin_coeffs=(0.0, 1.0), sim_klin_coeffs=(0.0, 1.0))
+
+
+@pytest.mark.parametrize("depth_mm", np.round(np.linspace(0.3, 7.1, 10), 2))
+def test_no_ghost_above_minus_60_db_linear_k(depth_mm: float):
+    # measured (issue 12): worst −71 dB with sinc8/4096; keys4/3072 gave −11 dB at 5.59 mm
+    level, where = psf.spur_db(psf.mirror_ascan(LINEAR_K, depth_mm))
+    assert level < -60.0, (depth_mm, where)
+
+
+@pytest.mark.parametrize("depth_mm", np.round(np.linspace(0.3, 6.2, 10), 2))
+def test_no_ghost_above_minus_60_db_configured_k(depth_mm: float):
+    # With the configured k (sample spacing +8 % at the sweep's end) fringes deeper than ≈6.2 mm
+    # come within 0.05 cycles/sample of the raw Nyquist there, where no interpolator separates
+    # them from their images (see processing.py, above TAPS): the test stops at 6.2 mm.
+    # Measured: worst −74 dB to 6.2 mm (keys4/3072: −25 dB).
+    level, where = psf.spur_db(psf.mirror_ascan(CFG, depth_mm))
+    assert level < -60.0, (depth_mm, where)
+
+
+def test_the_old_resampler_fails_the_ghost_test():
+    """The test can fail: the previous 4-tap cubic on 3072 points leaves the z + 1.72 mm image."""
+    cfg = dataclasses.replace(LINEAR_K, fft_length=3072)
+    proc = P.Processor(psf.noise_free(cfg), resampler="keys4")
+    level, where = psf.spur_db(psf.mirror_ascan(cfg, 4.83, proc))
+    assert level > -30.0
+    assert where * proc.pixel_mm == pytest.approx(4.83 + 1.72, abs=0.05)
+
+
+def test_theoretical_psf_is_the_fwhm_of_the_amplitude():
+    prof, um = P.theoretical_psf(CFG)
+    assert um == pytest.approx(11.6, abs=0.1)  # Hann × Gaussian source, |X| (issue 12: 11.6 µm)
+    assert P.fwhm(prof**2) * P.pixel_mm(CFG) * 1e3 / 16 == pytest.approx(8.3, abs=0.2)
