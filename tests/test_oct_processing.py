@@ -22,10 +22,11 @@ def model() -> SpectralModel:
 
 
 def _psf_fwhm_um(proc: P.Processor, raw: np.ndarray, bg: np.ndarray) -> float:
-    """FWHM of the reflector's peak from a 16× zero-padded FFT of the prepared spectrum."""
+    """FWHM of the reflector's peak |X| (amplitude, as theoretical_psf) from a 16× zero-padded
+    FFT of the prepared spectrum."""
     spec = proc.spectra(raw, background=bg).mean(axis=0)
     over = 16
-    profile = np.abs(np.fft.fft(spec, CFG.fft_length * over)[: CFG.depth_pixels * over]) ** 2
+    profile = np.abs(np.fft.fft(spec, CFG.fft_length * over)[: CFG.depth_pixels * over])
     profile[: 8 * over] = 0  # residual DC
     return P.fwhm(profile) * proc.pixel_mm * 1e3 / over
 
@@ -56,7 +57,7 @@ def test_dispersion_compensation_restores_axial_resolution(model: SpectralModel)
     raw = model.mirror(2.0, ascans=16)
     bg = model.base.astype(float)
     compensated = _psf_fwhm_um(P.Processor(CFG), raw, bg)
-    assert compensated <= 1.5 * theory_um
+    assert compensated <= 1.1 * theory_um  # measured 1.000× (|X|, sinc8/4096); was 1.5×
     # without compensation the simulated mismatch blurs the peak well beyond that
     raw_fwhm = _psf_fwhm_um(P.Processor(CFG, dispersion_rad=(0.0, 0.0)), raw, bg)
     assert raw_fwhm > 3 * theory_um

@@ -46,3 +46,27 @@ def test_theoretical_psf_is_the_fwhm_of_the_amplitude():
     prof, um = P.theoretical_psf(CFG)
     assert um == pytest.approx(11.6, abs=0.1)  # Hann × Gaussian source, |X| (issue 12: 11.6 µm)
     assert P.fwhm(prof**2) * P.pixel_mm(CFG) * 1e3 / 16 == pytest.approx(8.3, abs=0.2)
+
+
+@pytest.fixture(scope="module")
+def table() -> dict:
+    return psf.pipeline_psf_table(CFG)
+
+
+def test_pipeline_rolloff_is_the_sources(table: dict):
+    # measured (issue 12): −6 dB at 7.01 mm through the pipeline, −0.92 dB/mm; the config's source
+    # roll-off alone is −6 dB at 7.0 mm. Before (keys4 on 3072 points): 5.40 mm, −1.62 dB/mm.
+    assert table["rolloff_6db_mm"] == pytest.approx(CFG.sim_rolloff_6db_mm, abs=0.15)
+    # the model's own peak at 7 mm re 0.5 mm: −6.02·(49 − 0.25)/49 = −5.99 dB
+    assert table["peak_db_re_0p5mm"]["7"] == pytest.approx(-5.99, abs=0.2)
+
+
+def test_pipeline_fwhm_is_the_theoretical_amplitude_fwhm(table: dict):
+    _, theory_um = P.theoretical_psf(CFG)  # 11.59 µm
+    for depth, um in table["fwhm_amplitude_um"].items():  # measured 11.59 µm at all four
+        assert um == pytest.approx(theory_um, rel=0.02), depth
+
+
+def test_the_old_resampler_fails_the_rolloff_test():
+    old = psf.pipeline_psf_table(dataclasses.replace(CFG, fft_length=3072), resampler="keys4")
+    assert old["rolloff_6db_mm"] < CFG.sim_rolloff_6db_mm - 1.0  # measured 5.40 mm

@@ -356,6 +356,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 f"{res['sharpness_uncompensated']:.3g} -> {res['sharpness']:.3g} ({res['source']})",
                 file=sys.stderr,
             )
+            import dataclasses
+
+            from octbot.oct.psf import pipeline_psf_table
+
+            # roll-off and axial PSF through the processing with these coefficients, measured on
+            # simulated mirrors of the config's physics (issue 12): one JSON line, stderr
+            calibrated = dataclasses.replace(
+                cfg.oct, klin_coeffs=tuple(res["klin_coeffs"]),
+                dispersion_c2_rad=res["dispersion_c2_rad"],
+                dispersion_c3_rad=res["dispersion_c3_rad"],
+            )
+            print("pipeline psf (simulated mirrors): "
+                  + json.dumps(pipeline_psf_table(calibrated)), file=sys.stderr)
             text = "[oct]\n" + "\n".join([
                 f"klin_coeffs = [{', '.join(f'{c:.6g}' for c in res['klin_coeffs'])}]",
                 f"dispersion_c2_rad = {res['dispersion_c2_rad']:.4f}",

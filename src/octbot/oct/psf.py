@@ -54,7 +54,11 @@ def spur_db(x: NDArray, exclusion_px: int = PSF_EXCLUSION_PX) -> tuple[float, in
     return float(db[j] - db[i]), j
 
 
-def _fwhm_amplitude_um(proc: Processor, cfg: OctConfig, depth_mm: float, over: int = 16) -> float:
+def oversampled_profile(proc: Processor, cfg: OctConfig, depth_mm: float,
+                        over: int = 16) -> NDArray[np.float64]:
+    """|X| of a noise-free mirror on a grid `over`× finer than the pixels (zero-padded FFT of the
+    processor's own prepared spectra), so that peak and width carry no scalloping (a Hann
+    window's peak between two bins reads 1.4 dB low)."""
     from octbot.sim.spectra import SpectralModel
 
     c = noise_free(cfg)
@@ -63,17 +67,17 @@ def _fwhm_amplitude_um(proc: Processor, cfg: OctConfig, depth_mm: float, over: i
     spec = proc.spectra(raw, background=model.base.astype(float)).astype(np.complex128)
     profile = np.abs(np.fft.fft(spec.mean(axis=0), proc.points * over)[: proc.pixels * over])
     profile[: SKIP_PX * over] = 0
-    return fwhm(profile) * proc.pixel_mm * 1e3 / over
+    return profile
 
 
-def pipeline_psf_table(cfg: OctConfig) -> dict:
-    """Through the real Processor: the mirror's peak |X| vs depth (dB re 0.5 mm), the mean slope
-    (dB/mm, least squares over 0.5–7 mm), the −6 dB depth z6 from a fit of the config's roll-off
-    model (amplitude 2^−(z/z6)², i.e. dB(z) − dB(0.5) = −6.02·(z² − 0.25)/z6²), and the FWHM of
-    |X| (µm, air) at 0.5 / 2 / 4 / 6 mm."""
-    proc = Processor(noise_free(cfg))
+def pipeline_psf_table(cfg: OctConfig, resampler: str = "sinc8") -> dict:
+    """Through the real Processor (with `resampler`): the mirror's peak |X| (oversampled) vs
+    depth (dB re 0.5 mm); the mean slope (dB/mm, least squares over 0.5–7 mm); the −6 dB depth z6
+    from a fit of the config's roll-off model (amplitude 2^−(z/z6)², i.e. dB(z) − dB(0.5) =
+    −6.02·(z² − 0.25)/z6²); the FWHM of |X| (µm, air) at 0.5 / 2 / 4 / 6 mm."""
+    proc = Processor(noise_free(cfg), resampler=resampler)
     depths = np.array(ROLLOFF_DEPTHS_MM, dtype=float)
-    peaks = np.array([20 * math.log10(np.abs(mirror_ascan(cfg, d, proc)).max()) for d in depths])
+    peaks = np.array([20 * math.log10(oversampled_profile(proc, cfg, d).max()) for d in depths])
     rel = peaks - peaks[0]
     slope = float(np.polyfit(depths, rel, 1)[0])
     # Gaussian roll-off: amplitude 2^{-(z/z6)^2}·... with −6.02 dB at z6: dB(z) = −6.02·(z/z6)²
@@ -82,13 +86,15 @@ def pipeline_psf_table(cfg: OctConfig) -> dict:
     z6 = math.sqrt(-20 * math.log10(0.5) / -a) if a < 0 else math.inf
     return {
         "fft_length": cfg.fft_length,
-        "resampler": getattr(proc, "resampler", "keys4"),
+        "resampler": proc.resampler,
         "peak_db_re_0p5mm": {
             f"{d:g}": round(float(r), 2) for d, r in zip(depths, rel, strict=True)
         },
         "rolloff_db_per_mm": round(slope, 3),
         "rolloff_6db_mm": round(z6, 2),
         "config_rolloff_6db_mm": cfg.sim_rolloff_6db_mm,
-        "fwhm_amplitude_um": {f"{d:g}": round(_fwhm_amplitude_um(proc, cfg, d), 2)
-                              for d in PSF_DEPTHS_MM},
+        "fwhm_amplitude_um": {
+            f"{d:g}": round(fwhm(oversampled_profile(proc, cfg, d)) * proc.pixel_mm * 1e3 / 16, 2)
+            for d in PSF_DEPTHS_MM
+        },
     }
