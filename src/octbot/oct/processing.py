@@ -16,8 +16,9 @@ Pipeline per block of A-scans (all in float32/complex64, fused where it pays):
 
 1. background: the rolling average of the last `background_bscans` B-scans' median spectra removes
    the DC terms S(k)·(R_R + ΣR_n) and fixed-pattern fringes (`RollingBackground`);
-2. one fused gather (numba): cubic interpolation from raw samples onto the linear-k grid
-   (`fft_length` points over the same k-span), minus the resampled background, times the window and
+2. one fused gather (numba): 8-tap Kaiser-windowed-sinc interpolation from raw samples onto the
+   linear-k grid (`fft_length` = 4096 points over the same k-span; why: above TAPS), minus the
+   resampled background, times the window and
    e^{−iφ(κ)} and 1/Σwindow (so that a fringe of amplitude A reads A/2 in the A-scan);
 3. complex FFT (scipy.fft/pocketfft, in place); keep the first `depth_pixels` bins: the positive
    depths, where the dispersion is compensated (the mirror side carries 2φ and is discarded);
@@ -73,12 +74,12 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
 
 # The resampler: an 8-tap Kaiser-windowed sinc onto a 4096-point linear-k grid.
 #
-# Why (measured, /tmp protocol in tests/test_oct_psf.py and `psf.spur_table`): interpolating the
-# raw samples (2752, spanning the window's 2·7.4 mm of depth period) onto M linear-k points leaves
-# images of each fringe at raw frequency 1 − f; on the M grid they land at z + (M − 2752)·pixel
-# (and, chirped by the k-nonlinearity, ±≈1.2 mm about it). With M = 3072 that is z + 1.72 mm,
-# inside the window; Keys' cubic (4 taps) leaves them at −11 dB (linear k) / −25 dB (the
-# configured k) re the mirror, and its passband costs 5.1 dB at 7.1 mm (the roll-off error of
+# Why (measured with `oct.psf.mirror_ascan` / `spur_db`, as tests/test_oct_psf.py does):
+# interpolating the raw samples (2752, spanning the window's 2·7.4 mm of depth period) onto M
+# linear-k points leaves images of each fringe at raw frequency 1 − f; on the M grid they land at z
+# + (M − 2752)·pixel (and, chirped by the k-nonlinearity, ±≈1.2 mm about it). With M = 3072 that is
+# z + 1.72 mm, inside the window; Keys' cubic (4 taps) leaves them at −11 dB (linear k) / −25 dB
+# (the configured k) re the mirror, and its passband costs 5.1 dB at 7.1 mm (the roll-off error of
 # the issue). With M = 4096 they land at z + 7.23 mm, outside the window for z > 0.2 mm, so the
 # kernel needs no sharp stopband — only a flat passband to f = 0.5 and a stopband above f ≈ 0.9
 # (the images of shallow mirrors): 8 Kaiser-sinc taps with cutoff 0.7 cycles/sample, β = 6.
@@ -94,7 +95,9 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
 # ≈6.2 mm has local frequencies within 0.5 ± 0.05 cycles/sample, whose images lie next to
 # them in frequency and land near 14.8 mm − z ± 1.2 mm, i.e. inside the window: no interpolator
 # separates them (beyond 6.85 mm the raw data is itself aliased there); that is the raw
-# sampling's limit, not the resampler's. Cost per 512-A-scan B-scan: see `Processor` below.
+# sampling's limit, not the resampler's. Cost per 512-A-scan B-scan (Processor.bscan, one
+# thread, 2-core CI machine, same run, median of 40): before (keys4 unrolled, M=3072) 7.9–8.1 ms;
+# sinc8/4096 12.7–13.3 ms (gather 5.2–6.0 ms); sinc8/3072 11.0; keys4/2752 11.8–12.0 ms.
 TAPS = 8
 KAISER_CUTOFF = 0.7  # cycles per raw sample: −0.1 dB at 0.5, stopband above ≈0.9
 KAISER_BETA = 6.0
