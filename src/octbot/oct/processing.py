@@ -83,8 +83,8 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
 # the issue). With M = 4096 they land at z + 7.23 mm, outside the window for z > 0.2 mm, so the
 # kernel needs no sharp stopband — only a flat passband to f = 0.5 and a stopband above f ≈ 0.9
 # (the images of shallow mirrors): 8 Kaiser-sinc taps with cutoff 0.7 cycles/sample, β = 6.
-# Worst spur, mirror at 10 depths 0.3–7.1 mm, outside ±PSF_EXCLUSION_PX of the peak (noise-free
-# simulation), and the extra loss at 7.1 mm vs no interpolation:
+# Worst spur, mirror at 10 depths 0.3–7.1 mm, outside ±12 px (psf.PSF_EXCLUSION_PX) (noise-free
+# simulation), and the extra loss of the pixel peak at 7.1 mm vs no interpolation:
 #   M=3072 keys4      −11 dB (lin k) / −25 dB (cfg k)   −5.3 dB
 #   M=3072 sinc8 fc.5 −19 / −26                          −4.6 dB
 #   M=3072 sinc16 fc.5 −66 / −28 (cfg: −71 to 6.34 mm)   −3.5 dB
