@@ -60,11 +60,15 @@ def test_aligned_eye_shows_apex_at_target_depth_and_pupil_centred(aligned):
 
 def test_reference_arm_shift_moves_the_image_by_the_same_distance():
     base, px = _bscan(aligned_geometry())
+    # the apex reflex stands ≈80 dB over the noise (98 dB sensitivity, Fresnel 2 %): the metric's
+    # default leading-edge threshold (noise + 15 dB) then meets the Hann window's sidelobes (−65 dB
+    # at ±10 px) and lands up to 2.3 px early depending on the sub-pixel position (measured over
+    # 18 shifts); 30 dB clears them (measured error ≤ 0.03 px), so the tolerance is a quarter pixel
     for d_mm in (0.4, -0.25, -1.3):  # the apex (at 1.0 mm) stays inside the window
         moved, _ = _bscan(aligned_geometry(ref_arm_mm=75.0 + d_mm))
-        a0 = metrics.bscan_apex(base, CFG, px)
-        a1 = metrics.bscan_apex(moved, CFG, px)
-        assert a1.depth_mm - a0.depth_mm == pytest.approx(-d_mm, abs=px)  # longer arm: shallower
+        a0 = metrics.bscan_apex(base, CFG, px, margin_db=30.0)
+        a1 = metrics.bscan_apex(moved, CFG, px, margin_db=30.0)
+        assert a1.depth_mm - a0.depth_mm == pytest.approx(-d_mm, abs=0.25 * px)  # longer: shallower
         # and the whole image, not only the apex: the B-scans correlate best at that depth shift
         b0 = base.astype(float) - base.mean()
         b1 = moved.astype(float) - moved.mean()

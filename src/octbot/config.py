@@ -658,12 +658,23 @@ class OctConfig:
     sim_klin_coeffs: tuple[float, ...] = _f(ge=-10, le=10)
     sim_dispersion_c2_rad: float = _f(ge=-1000, le=1000)
     sim_dispersion_c3_rad: float = _f(ge=-1000, le=1000)
-    # counts of the digitizer's samples: within a uint16's range
-    sim_counts_unit_reflectance: float = _f(gt=0, le=_U16_MAX)  # fringe of a perfect mirror
-    sim_offset_counts: float = _f(ge=0, le=_U16_MAX)  # receiver output at zero light: mid-scale
-    sim_reference_counts: float = _f(ge=0, le=_U16_MAX)  # reference spectrum left after balancing
-    sim_detector_noise_counts: float = _f(ge=0, le=_U16_MAX)  # receiver + ADC noise, rms (assumed)
-    sim_shot_noise_counts: float = _f(ge=0, le=_U16_MAX)  # at the spectrum's peak, rms (assumed)
+    # --- detector chain (sim.toml [oct] documents each figure's source; bounds: physical ranges)
+    # mean power on the eye during a sweep; 10 mW is far above any eye-safe 1060 nm exposure
+    sim_sample_power_mw: float = _f(gt=0, le=10)
+    # fraction of a perfect reflector's light that the fibre recouples and brings to the receiver
+    sim_return_efficiency: float = _f(gt=0, le=1)
+    # reference-arm power at the balanced receiver (both photodiodes together), mean over a sweep
+    sim_reference_power_mw: float = _f(gt=0, le=100)
+    sim_responsivity_a_per_w: float = _f(gt=0, le=2)  # InGaAs: ≤ 1.3 A/W at any wavelength
+    sim_transimpedance_v_per_a: float = _f(gt=0, le=1e8)  # receiver's gain into the digitizer
+    sim_receiver_noise_pa_per_rthz: float = _f(ge=0, le=1e6)  # input-referred current noise
+    sim_receiver_bandwidth_mhz: float = _f(gt=0, le=1e5)  # −3 dB, 2-pole low-pass
+    sim_rin_db_per_hz: float = _f(ge=-200, le=0)  # source's relative intensity noise
+    sim_cmrr_db: float = _f(ge=0, le=100)  # balanced receiver's common-mode rejection
+    sim_adc_range_v: float = _f(gt=0, le=100)  # digitizer input span, peak to peak
+    sim_sample_rate_msps: float = _f(gt=0, le=1e5)  # digitizer sample rate
+    # receiver output at zero light in counts: mid-scale (within a uint16's range)
+    sim_offset_counts: float = _f(ge=0, le=_U16_MAX)
     # depth of −6 dB sensitivity roll-off (assumed: a long-coherence swept source, so the whole
     # anterior chamber is visible as in the paper's Fig. 6b); 1 m: beyond any swept source
     sim_rolloff_6db_mm: float = _f(gt=0, le=1000)
@@ -734,6 +745,32 @@ class OctConfig:
         w0 = FWHM/√(2 ln 2), z_R = π·w0²/λ."""
         w0_mm = self.sim_lateral_resolution_um * 1e-3 / math.sqrt(2 * math.log(2))
         return math.pi * w0_mm**2 / (self.center_wavelength_nm * 1e-6)
+
+    @property
+    def sim_sample_period_s(self) -> float:
+        return 1e-6 / self.sim_sample_rate_msps
+
+    @property
+    def sim_spectrum_mean(self) -> float:
+        """Mean over a sweep of the source spectrum S(k) (peak 1), for a sweep linear in time:
+        the mean power a power meter reads is this fraction of the spectrum's peak power."""
+        a = 2 * math.sqrt(math.log(2)) * (self.sweep_k_span_per_mm / 2) / self.source_fwhm_k_per_mm
+        return math.sqrt(math.pi) * math.erf(a) / (2 * a)
+
+    @property
+    def sim_volts_per_count(self) -> float:
+        return self.sim_adc_range_v / (1 << self.adc_bits)
+
+    @property
+    def sim_counts_unit_reflectance(self) -> float:
+        """Fringe amplitude (counts) of a perfect reflector at the spectrum's peak, from the
+        detector chain: balanced detection doubles the cross term, i = 2·ρ·√(P_ref·P_s)
+        (Izatt & Choma 2008, eq. 2.8 with a balanced pair), P_s = P_eye·η_return; both arms'
+        powers at the spectrum's peak are their means over S's mean."""
+        p_ref = self.sim_reference_power_mw * 1e-3 / self.sim_spectrum_mean
+        p_s = self.sim_sample_power_mw * 1e-3 * self.sim_return_efficiency / self.sim_spectrum_mean
+        amps = 2 * self.sim_responsivity_a_per_w * math.sqrt(p_ref * p_s)
+        return amps * self.sim_transimpedance_v_per_a / self.sim_volts_per_count
 
     @property
     def adc_max(self) -> int:

@@ -10,23 +10,29 @@ Optical Coherence Tomography, 2008, eq. 2.8, balanced detection so the DC is mos
   `OctConfig.sim_klin_coeffs`), and k_n = k_c + κ_n·Δk/2 (Δk: the sweep's span);
 - S(k): the Gaussian source spectrum, 1060 nm centre, 100 nm FWHM (SPEC §1), peak 1;
 - z_m: the optical depth (air-equivalent, mm) of reflector m from the zero-delay plane;
-- A_m = counts_unit·√R_m·(sensitivity roll-off at |z_m|)·(confocal gate)·(anti-alias filter): the
-  fringe amplitude in ADC counts; the roll-off of a swept source follows its coherence length,
-  modelled as a Gaussian that falls by 6 dB at `sim_rolloff_6db_mm`;
+- A_m = counts_unit·√R_m·(sensitivity roll-off at |z_m|)·(receiver low-pass at the fringe's
+  frequency)·(confocal gate): the fringe amplitude in ADC counts. counts_unit comes from the
+  detector chain (`detector_budget`: sample and reference power, responsivity, balanced-receiver
+  gain, volts per count); the roll-off of a swept source follows its coherence length, modelled as
+  a Gaussian that falls by 6 dB at `sim_rolloff_6db_mm`. Nothing is erased at the window's edge: a
+  reflector beyond it folds back as the sampling dictates;
 - φ(κ) = c2·κ² + c3·κ³: the arms' dispersion mismatch (the truth that calibration must find);
-- noise: receiver + ADC noise (white) and shot noise ∝ √S(k) from the reference light.
+- noise: shot noise of the reference light (∝ √S(k)), the receiver's own noise (white), the
+  source's RIN left after balancing (∝ S(k)), and the 12-bit rounding; shot-noise limited.
 
 Samples are rounded and clipped to 12 bits and stored in uint16, as the AlazarTech card delivers.
 
 Speed: the reflector sum runs in one numba kernel with a vectorizable cosine (range reduction to
 [−π, π] and a degree-14 even polynomial: error < 5e-6), so a 512-A-scan B-scan with ~10 reflectors
-per A-scan costs a few ms; noise comes from a bank drawn once (rng draws cost ≈11 ns per sample,
-which alone would be 15 ms per B-scan) at a random offset per A-scan.
+per A-scan costs a few ms; noise comes from a counter-based generator inside the quantizing kernel
+(splitmix64 of a per-acquisition key and the sample's index): fresh for every acquisition, ≈1 ns a
+sample, where numpy's generator costs ≈11 ns (15 ms per B-scan).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,9 +42,6 @@ from octbot.oct.processing import HAVE_NUMBA, kappa_of_raw
 
 if HAVE_NUMBA:
     import numba
-
-NOISE_BANK = 1 << 20
-
 
 if HAVE_NUMBA:
     _INV_2PI = np.float32(1.0 / (2.0 * math.pi))
@@ -85,16 +88,139 @@ if HAVE_NUMBA:
                     p = p * y2 + _ONE
                     acc[s] += A * p
 
+    _M1 = np.uint64(0xBF58476D1CE4E5B9)
+    _M2 = np.uint64(0x94D049BB133111EB)
+    _GOLD = np.uint64(0x9E3779B97F4A7C15)
+    _S30 = np.uint64(30)
+    _S27 = np.uint64(27)
+    _S31 = np.uint64(31)
+    _S16 = np.uint64(16)
+    _S32 = np.uint64(32)
+    _S48 = np.uint64(48)
+    _MASK16 = np.uint64(0xFFFF)
+    _U16_SCALE = np.float32(1.0 / 65536.0)
+    _SQRT3 = np.float32(math.sqrt(3.0))
+    _TWO = np.float32(2.0)
+
     @numba.njit(nogil=True, fastmath=True, cache=True)
-    def _quantize_numba(acc, env, base, sigma, bank, offsets, top, out):  # type: ignore[no-untyped-def]
+    def _quantize_numba(acc, env, base, sigma, key, top, out):  # type: ignore[no-untyped-def]
+        # noise: a counter-based generator (splitmix64 of key + sample index, Steele et al.,
+        # OOPSLA 2014): fresh for every acquisition, no state, vectorizable. Its 64 bits give four
+        # 16-bit uniforms whose sum, centred and scaled by √3, has unit variance (Irwin–Hall n=4:
+        # Gaussian to within its ±3.46σ tails; the FFT's sum over 2752 samples is Gaussian anyway)
         n_a, n_s = acc.shape
         for a in range(n_a):
-            o = offsets[a]
+            row = key + np.uint64(a) * np.uint64(n_s)
             for s in range(n_s):
-                v = base[s] + env[s] * acc[a, s] + sigma[s] * bank[o + s]
+                z = (row + np.uint64(s)) * _GOLD
+                z = (z ^ (z >> _S30)) * _M1
+                z = (z ^ (z >> _S27)) * _M2
+                z = z ^ (z >> _S31)
+                u = (np.float32(z & _MASK16) + np.float32((z >> _S16) & _MASK16)
+                     + np.float32((z >> _S32) & _MASK16) + np.float32(z >> _S48)) * _U16_SCALE
+                g = (u - _TWO) * _SQRT3
+                v = base[s] + env[s] * acc[a, s] + sigma[s] * g
                 v = np.floor(v + np.float32(0.5))
                 v = min(max(v, np.float32(0.0)), top)
                 out[a, s] = np.uint16(v)
+
+
+def _noise_numpy(key: int, n_a: int, n_s: int) -> NDArray[np.float32]:
+    """The numba kernel's counter-based noise, in numpy (fallback path and tests)."""
+    with np.errstate(over="ignore"):
+        idx = np.uint64(key) + np.arange(n_a * n_s, dtype=np.uint64).reshape(n_a, n_s)
+        z = idx * np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    m = np.uint64(0xFFFF)
+    u = sum(((z >> np.uint64(sh)) & m).astype(np.float32) for sh in (0, 16, 32, 48))
+    return ((u / np.float32(65536.0) - np.float32(2.0)) * np.float32(math.sqrt(3.0))).astype(
+        np.float32
+    )
+
+
+ELEMENTARY_CHARGE_C = 1.602176634e-19  # SI 2019, exact
+
+
+@dataclass(frozen=True)
+class DetectorBudget:
+    """The detector chain in digitizer counts per sample (rms at the spectrum's peak, where the
+    reference light, and so shot noise and RIN, is strongest), from `OctConfig`'s physics."""
+
+    unit_fringe_counts: float  # fringe amplitude of a perfect reflector at the spectrum's peak
+    shot_counts: float  # reference light's shot noise
+    receiver_counts: float  # receiver's input-referred current noise
+    rin_counts: float  # source intensity noise left after balancing
+    quantization_counts: float  # 12-bit rounding, 1/√12
+    residual_reference_counts: float  # reference spectrum left after balancing (CMRR)
+    noise_bandwidth_hz: float  # the receiver low-pass's equivalent noise bandwidth
+    electrons_per_sweep: float  # sample-arm photoelectrons of a perfect reflector, one sweep
+    sensitivity_shot_limited_db: float  # 10·log10 of the above (Choma et al. 2003)
+    sensitivity_db: float  # the same, degraded by receiver, RIN and quantization noise
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.__dict__.items()}
+
+
+def receiver_response(cfg: OctConfig, freq_hz: NDArray | float) -> NDArray:
+    """|H(f)| of the receiver's 2-pole Butterworth low-pass (−3 dB at its bandwidth)."""
+    x = np.asarray(freq_hz, dtype=float) / (cfg.sim_receiver_bandwidth_mhz * 1e6)
+    return 1.0 / np.sqrt(1.0 + x**4)
+
+
+def fringe_frequency_hz(cfg: OctConfig, depth_mm: NDArray | float) -> NDArray:
+    """Electrical frequency of a reflector's fringe: a reflector at the window's edge
+    (depth_window_mm) makes N/2 cycles per sweep of N samples, the digitizer's Nyquist rate."""
+    return np.abs(np.asarray(depth_mm, dtype=float)) / cfg.depth_window_mm * (
+        cfg.sim_sample_rate_msps * 1e6 / 2
+    )
+
+
+def detector_budget(cfg: OctConfig) -> DetectorBudget:
+    """Signal and noise per sample from the detector's physics.
+
+    Balanced detection of P_ref and P_s = R·P_eye·η (both ∝ S(k)): the fringe current is
+    2ρ√(P_ref·P_s); the noise current densities (A²/Hz, one-sided) are shot 2e·ρ·P_ref (both
+    diodes' currents), receiver i_n², and RIN·(ρ·P_ref)²·10^(−CMRR/10) (common-mode, rejected).
+    Sampling folds all the noise the receiver passes into the Nyquist band, so a sample's variance
+    is density × the low-pass's equivalent noise bandwidth (2-pole Butterworth: π/(2√2)·f_c).
+    Counts: × transimpedance / (volts per count); quantization adds 1/12 count².
+
+    Sensitivity (shot-noise limited, one perfect reflector): SNR = ρ·P_s·τ/e, the photoelectrons
+    the sample arm gives in the sweep's τ = N/f_s (Choma, Sarunic, Yang & Izatt, "Sensitivity
+    advantage of swept source and Fourier domain optical coherence tomography", Opt. Express 11,
+    2183 (2003); Leitgeb, Hitzenberger & Fercher, Opt. Express 11, 889 (2003)); the other noises
+    reduce it by shot/total noise power, averaged over the sweep's spectrum."""
+    s_mean = cfg.sim_spectrum_mean
+    rho = cfg.sim_responsivity_a_per_w
+    gain = cfg.sim_transimpedance_v_per_a / cfg.sim_volts_per_count  # counts per ampere
+    i_ref_peak = rho * cfg.sim_reference_power_mw * 1e-3 / s_mean
+    enbw = cfg.sim_receiver_bandwidth_mhz * 1e6 * math.pi / (2 * math.sqrt(2))
+    cm = 10 ** (-cfg.sim_cmrr_db / 10)
+    shot = math.sqrt(2 * ELEMENTARY_CHARGE_C * i_ref_peak * enbw) * gain
+    rx = cfg.sim_receiver_noise_pa_per_rthz * 1e-12 * math.sqrt(enbw) * gain
+    rin = math.sqrt(10 ** (cfg.sim_rin_db_per_hz / 10) * enbw * cm) * i_ref_peak * gain
+    quant = 1 / math.sqrt(12)
+    tau = cfg.samples_per_ascan * cfg.sim_sample_period_s
+    p_s = cfg.sim_sample_power_mw * 1e-3 * cfg.sim_return_efficiency
+    electrons = rho * p_s * tau / ELEMENTARY_CHARGE_C
+    # the sweep's spectrum on a linear sweep: shot ∝ S, RIN ∝ S², the others flat
+    nu = np.linspace(-1, 1, cfg.samples_per_ascan)
+    env = np.exp(-4 * math.log(2) * (nu * cfg.sweep_k_span_per_mm / 2
+                                     / cfg.source_fwhm_k_per_mm) ** 2)
+    shot_var = shot**2 * env
+    total_var = shot_var + rx**2 + rin**2 * env**2 + quant**2
+    # the shot-limited SNR grows with S (signal² ∝ S², shot ∝ S); weight each sample by S
+    fraction = float(np.sum(env * env / total_var) / np.sum(env * env / shot_var))
+    return DetectorBudget(
+        unit_fringe_counts=cfg.sim_counts_unit_reflectance, shot_counts=shot,
+        receiver_counts=rx, rin_counts=rin, quantization_counts=quant,
+        residual_reference_counts=math.sqrt(cm) * i_ref_peak * gain,
+        noise_bandwidth_hz=enbw, electrons_per_sweep=electrons,
+        sensitivity_shot_limited_db=10 * math.log10(electrons),
+        sensitivity_db=10 * math.log10(electrons * fraction),
+    )
 
 
 class SpectralModel:
@@ -116,32 +242,37 @@ class SpectralModel:
         self.two_dk = (2 * dk).astype(np.float32)
         self.phi = phi.astype(np.float32)
         self.env = env.astype(np.float32)
-        # background: the receiver's offset, the residual reference spectrum, and a stray
-        # reflection inside the interferometer (a fixed fringe in every A-scan)
+        # background: the receiver's offset, the reference spectrum left after balancing, and a
+        # stray reflection inside the interferometer (a fixed fringe in every A-scan)
+        self.budget = detector_budget(cfg)
+        b = self.budget
         zf = cfg.sim_fixed_pattern_depth_mm
         fixed = cfg.sim_fixed_pattern_counts * np.cos(2 * self.k_mm * zf + phi)
-        self.base = (cfg.sim_offset_counts + env * (cfg.sim_reference_counts + fixed)).astype(
+        self.base = (cfg.sim_offset_counts + env * (b.residual_reference_counts + fixed)).astype(
             np.float32
         )
+        # per-sample noise (quantization comes from the rounding itself): shot ∝ √S, RIN ∝ S
         self.sigma = np.sqrt(
-            cfg.sim_detector_noise_counts**2 + cfg.sim_shot_noise_counts**2 * env
+            b.receiver_counts**2 + b.shot_counts**2 * env + b.rin_counts**2 * env**2
         ).astype(np.float32)
-        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EC7]))
-        self.bank = rng.standard_normal(NOISE_BANK + n, dtype=np.float32)
-        self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD161]))
+        # counter-based noise: each acquisition takes the next 2⁴⁰ counter values of this seed's
+        # stream, so no two acquisitions (up to 2²⁴ of them) share noise
+        seq = np.random.SeedSequence([seed, 0x5EC7])
+        self._noise_key = int(seq.generate_state(1, np.uint64)[0])
+        self.acquisitions = 0
         self.top = np.float32(cfg.adc_max)
 
     # ----------------------------------------------------------------------------- amplitudes
     def depth_factor(self, depth_mm: NDArray) -> NDArray:
         """Sensitivity vs optical depth: the source's roll-off (−6 dB at `sim_rolloff_6db_mm`) and
-        the receiver's anti-alias low-pass, which removes what lies beyond the depth window
-        (a reflector in front of the zero delay shows as its mirror image at |z|)."""
+        the receiver's low-pass at the fringe's frequency. Nothing is cut at the window's edge: a
+        reflector beyond it makes a fringe above the digitizer's Nyquist rate, which the sampling
+        folds back to 2·window − z (as on the rig), attenuated only by the receiver (−3 dB at the
+        edge for a 400 MHz receiver at 800 MS/s). A reflector in front of the zero delay shows as
+        its mirror image at |z|."""
         z = np.abs(depth_mm)
         rolloff = np.exp(-math.log(2) * (z / self.cfg.sim_rolloff_6db_mm) ** 2)
-        edge = self.cfg.depth_window_mm
-        with np.errstate(over="ignore"):
-            antialias = 1.0 / (1.0 + np.exp((z - edge) / 0.05))
-        return rolloff * antialias
+        return rolloff * receiver_response(self.cfg, fringe_frequency_hz(self.cfg, z))
 
     def amplitude_counts(self, reflectance: NDArray, depth_mm: NDArray) -> NDArray:
         """Fringe amplitude (counts) of reflectors with these (effective) reflectances."""
@@ -150,6 +281,13 @@ class SpectralModel:
         )
 
     # ------------------------------------------------------------------------------ synthesis
+    def next_noise_key(self) -> int:
+        """The counter-based generator's start for the next acquisition (fresh noise each time;
+        the same seed gives the same sequence of acquisitions: deterministic tests)."""
+        key = (self._noise_key + (self.acquisitions << 40)) & ((1 << 64) - 1)
+        self.acquisitions += 1
+        return key
+
     def synthesize(
         self, depth_mm: NDArray, amp_counts: NDArray, out: NDArray[np.uint16] | None = None
     ) -> NDArray[np.uint16]:
@@ -165,12 +303,11 @@ class SpectralModel:
         # 2·k_c·z is large (≈1.2e4 rad/mm): reduce it in float64, leave the small part to float32
         theta0 = np.mod(2 * self.k_c * depth, 2 * math.pi).astype(np.float32)
         d32 = depth.astype(np.float32)
-        offsets = self.rng.integers(0, NOISE_BANK, size=n_a).astype(np.int64)
+        key = self.next_noise_key()
         acc = np.empty((n_a, self.samples), dtype=np.float32)
         if HAVE_NUMBA:
             _fringes_numba(self.two_dk, self.phi, d32, theta0, amp, acc)
-            _quantize_numba(acc, self.env, self.base, self.sigma, self.bank, offsets, self.top,
-                            out)
+            _quantize_numba(acc, self.env, self.base, self.sigma, np.uint64(key), self.top, out)
         else:  # pragma: no cover - numpy fallback, slow
             acc[:] = 0
             for c in range(depth.shape[1]):
@@ -178,7 +315,7 @@ class SpectralModel:
                 if np.any(rows):
                     x = theta0[rows, c, None] + self.two_dk * d32[rows, c, None] + self.phi
                     acc[rows] += amp[rows, c, None] * np.cos(x)
-            noise = self.bank[offsets[:, None] + np.arange(self.samples)]
+            noise = _noise_numpy(key, n_a, self.samples)
             v = np.floor(self.base + self.env * acc + self.sigma * noise + 0.5)
             out[:] = np.clip(v, 0, self.top).astype(np.uint16)
         return out
@@ -199,3 +336,48 @@ def mirror_pair(
     them from the rig (the mirror, or the reference arm, moved in between)."""
     model = SpectralModel(cfg, seed)
     return model.mirror(depths_mm[0]), model.mirror(depths_mm[1])
+
+
+def measure_sensitivity(
+    cfg: OctConfig, depth_mm: float = 1.0, reflectance: float | None = None,
+    ascans: int = 512, seed: int = 0,
+) -> dict[str, float]:
+    """Sensitivity as a rig measures it, through `octbot.oct.processing.Processor`: a mirror of
+    known reflectance (`sim_mirror_reflectance`: the ND attenuation) at `depth_mm`, its peak power
+    over the noise floor's variance (the same bins of an acquisition with no reflector), plus the
+    attenuation: SNR_dB − 10·log10(R). Returns the figures in dB with the model's beside them."""
+    from octbot.oct.processing import Processor
+
+    r = cfg.sim_mirror_reflectance if reflectance is None else reflectance
+    model = SpectralModel(cfg, seed)
+    proc = Processor(cfg)
+    bg = model.base.astype(float)
+    x = np.abs(proc.complex_depth(model.mirror(depth_mm, ascans, r), background=bg)) ** 2
+    dark = model.synthesize(np.zeros((ascans, 1)), np.zeros((ascans, 1)))
+    n = proc.complex_depth(dark, background=bg)
+    px = round(depth_mm / proc.pixel_mm)
+    peak = float(x[:, px - 3 : px + 4].max(axis=1).mean())
+    lo, hi = max(px - 100, 20), min(px + 100, cfg.depth_pixels)
+    floor = n[:, lo:hi]
+    noise = float(np.mean(np.abs(floor - floor.mean(axis=0)) ** 2))
+    snr_db = 10 * math.log10(peak / noise)
+    b = model.budget
+    # what the processing gives up against the model's matched-filter figure: the window is no
+    # matched filter for a Gaussian spectrum under shot noise (∝ S), and the mirror's roll-off
+    from octbot.oct.processing import window_values
+
+    w = window_values(cfg.window, cfg.samples_per_ascan)
+    env = model.env.astype(float)
+    var = model.sigma.astype(float) ** 2 + 1 / 12
+    window_loss = float(np.sum(w * env) ** 2 / np.sum(w * w * var) / np.sum(env * env / var))
+    depth_loss = float(model.depth_factor(np.array(depth_mm))) ** 2
+    return {
+        "sensitivity_measured_db": snr_db - 10 * math.log10(r),
+        "mirror_snr_db": snr_db,
+        "attenuation_db": -10 * math.log10(r),
+        "sensitivity_model_db": b.sensitivity_db,
+        "sensitivity_model_shot_limited_db": b.sensitivity_shot_limited_db,
+        "window_loss_db": 10 * math.log10(window_loss),
+        "depth_loss_db": 10 * math.log10(depth_loss),
+        "depth_mm": depth_mm,
+    }
