@@ -562,7 +562,7 @@ class EyeAnatomy:
     cornea_group_index: float = _f(ge=1, le=2)
     aqueous_group_index: float = _f(ge=1, le=2)
     # Fresnel reflectances ((n1−n2)/(n1+n2))² from the phase indices above
-    cornea_anterior_reflectance: float = _f(ge=0, le=1)  # air → cornea 1.376
+    cornea_anterior_reflectance: float = _f(ge=0, le=1)  # air → tear film ≈1.33 (+ epithelium)
     cornea_posterior_reflectance: float = _f(ge=0, le=1)  # cornea → aqueous 1.336
     lens_anterior_reflectance: float = _f(ge=0, le=1)  # aqueous → lens cortex 1.386
     # diffuse (non-specular) backscatter of a surface seen at normal incidence; it falls as cos^p of
