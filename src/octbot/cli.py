@@ -343,21 +343,35 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             from octbot.oct.calibration import calibrate_oct
 
             if args.mirror:
+                if not args.mirror_mm or len(args.mirror_mm) != len(args.mirror):
+                    raise ConfigError(
+                        "calibrate oct --mirror: give each measurement's position with --mirror-mm "
+                        "(as many as --mirror files): the depth scale comes from them"
+                    )
                 spectra = tuple(np.load(p) for p in args.mirror)
+                positions = tuple(args.mirror_mm)
                 source = "measured mirror"
             else:
                 from octbot.sim.spectra import mirror_pair  # the simulated rig's mirror
 
-                spectra = mirror_pair(cfg.oct, seed=cfg.sim.seed)
+                # the reference arm moved by 2.0 mm between them (a known displacement)
+                positions = (1.2, 3.2)
+                spectra = mirror_pair(cfg.oct, positions, seed=cfg.sim.seed)
                 source = "simulated mirror"
-            res = calibrate_oct(spectra, cfg=cfg.oct, source=source)  # type: ignore[arg-type]
+            res = calibrate_oct(spectra, positions_mm=positions, cfg=cfg.oct, source=source)
             print(
-                f"k-linearization residual {res['klin_residual']:.2e}; sharpness "
-                f"{res['sharpness_uncompensated']:.3g} -> {res['sharpness']:.3g} ({res['source']})",
+                f"k-linearization (degree {res['klin_degree']}): fit residual "
+                f"{res['klin_fit_residual_rad']:.2e} rad rms; dispersion c2 "
+                f"{res['dispersion_c2_rad']:.3f} rad, c3 {res['dispersion_c3_rad']:.3f} rad "
+                f"(sharpness {res['sharpness_uncompensated']:.3g} -> {res['sharpness']:.3g}); "
+                f"depth scale {res['depth_pixel_um']:.5f} um/pixel from the mirror displacement "
+                f"(nominal {res['depth_pixel_um_nominal']:.5f}; line residual "
+                f"{res['depth_scale_residual_um']:.3f} um) ({res['source']})",
                 file=sys.stderr,
             )
             text = "[oct]\n" + "\n".join([
-                f"klin_coeffs = [{', '.join(f'{c:.6g}' for c in res['klin_coeffs'])}]",
+                # 10 digits: a coefficient of ≈1 off by 1e-6 moves the phase at 6 mm by 4 mrad
+                f"klin_coeffs = [{', '.join(f'{c:.10g}' for c in res['klin_coeffs'])}]",
                 f"dispersion_c2_rad = {res['dispersion_c2_rad']:.4f}",
                 f"dispersion_c3_rad = {res['dispersion_c3_rad']:.4f}",
             ]) + "\n"
@@ -540,9 +554,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("calibrate", help="calibrate the rig and write the result into a config")
     c.add_argument("what", choices=["cameras", "oct"])
-    c.add_argument("--mirror", type=Path, nargs=2, metavar="NPY",
-                   help="oct: two recorded mirror measurements (uint16 .npy, A-scans × samples) "
-                   "at different depths; simulated when absent")
+    c.add_argument("--mirror", type=Path, nargs="+", metavar="NPY",
+                   help="oct: two or more recorded mirror measurements (uint16 .npy, A-scans × "
+                   "samples) at different depths; simulated when absent")
+    c.add_argument("--mirror-mm", type=float, nargs="+", metavar="MM",
+                   help="oct: where each --mirror measurement was taken (mm of optical path away "
+                   "from the zero delay, e.g. the reference arm stage's readings): the known "
+                   "displacements set the depth scale")
     c.add_argument("--config", type=Path)
     c.add_argument("--write", type=Path, help="config file to write the result into")
     c.set_defaults(func=cmd_calibrate)

@@ -524,6 +524,7 @@ class SimConfig:
 
 # ------------------------------------------------------------------------------------------- oct
 # The OCT engine (issue 3); values with units and sources in [oct] of sim.toml.
+KLIN_MAX_TERMS = 24  # coefficients of the k-linearization polynomial at most (OctConfig)
 WindowName = Literal["hann", "hamming", "blackman", "none"]
 
 
@@ -622,13 +623,13 @@ class OctConfig:
     galvo_limit_v: float = _f(gt=0, le=10)  # NI-9263 output range, ±10 V (SPEC §1)
     # ------------------------------------------------------------------------- processing
     # k-linearization: the normalized wavenumber κ ∈ [−1, 1] of raw sample n, as a polynomial in
-    # ν = 2n/(N−1) − 1 (ascending powers). From `octbot calibrate oct`; default = the simulator's:
-    # κ = ν + b2·(ν² − 1) + b3·(ν³ − ν) with b2 = 0.03, b3 = 0.01 (ends fixed at ±1; the local
-    # sample spacing varies by −7…+8 %, like an unclocked swept source's). Each |coefficient| ≤ 10:
-    # κ and ν both span [−1, 1], so a larger one folds the sweep back on itself (not monotonic).
+    # ν = 2n/(N−1) − 1 (ascending powers, up to degree KLIN_MAX_TERMS − 1). From `octbot calibrate
+    # oct`; identity [0, 1] before calibration. Each |coefficient| ≤ 10: κ and ν both span
+    # [−1, 1]; the simulated rig's degree-17 fit has none above 2.
     klin_coeffs: tuple[float, ...] = _f(ge=-10, le=10)
-    # dispersion compensation φ(κ) = c2·κ² + c3·κ³ (rad) on the linear-k grid; from calibration
-    # (±1000 rad: assumed, ≈40 × the rig's 24 rad, beyond any glass in an interferometer's arms)
+    # dispersion compensation φ(κ) = c2·κ² + c3·κ³ (rad) on the linear-k grid; from calibration,
+    # 0 before it (±1000 rad: assumed, ≈40 × the simulated rig's 24 rad, beyond any glass in an
+    # interferometer's arms)
     dispersion_c2_rad: float = _f(ge=-1000, le=1000)
     dispersion_c3_rad: float = _f(ge=-1000, le=1000)
     window: WindowName
@@ -653,9 +654,20 @@ class OctConfig:
     # ≈156 B-scans/s (6.4 ms each, SPEC §1), so 1000 is already beyond any scan
     live_max_rate_hz: float = _f(gt=0, le=1000)
     # ------------------------------------------------------------------- simulator's physics
-    # true k-sampling and dispersion mismatch of the simulated engine (what calibration recovers);
-    # bounds as klin_coeffs and the dispersion above
+    # true k-sampling and dispersion mismatch of the simulated engine (what calibration recovers;
+    # `sim.spectra.true_kappa`); bounds as klin_coeffs and the dispersion above
     sim_klin_coeffs: tuple[float, ...] = _f(ge=-10, le=10)
+    # drive phase at the sweep's end of a sinusoidally driven filter (0: linear drive; π/2 would be
+    # the whole half-period, where k stops and turns)
+    sim_klin_drive_rad: float = _f(ge=0, le=1.5)
+    # sinusoidal ripple of k(t): amplitude in raw samples (10: assumed, far beyond the 0.5 of the
+    # simulated rig; monotonicity is checked by the simulator) and whole or half cycles per sweep
+    sim_klin_ripple_samples: float = _f(ge=0, le=10)
+    sim_klin_ripple_cycles: float = _f(ge=0, le=50)
+    # per-sweep trigger/sample-clock timing jitter, rms in raw samples (1: assumed, a whole sample)
+    sim_klin_jitter_samples: float = _f(ge=0, le=1)
+    # true sweep span over the nominal one that depth_window_mm implies (±20 %: assumed)
+    sim_klin_span_ratio: float = _f(ge=0.8, le=1.2)
     sim_dispersion_c2_rad: float = _f(ge=-1000, le=1000)
     sim_dispersion_c3_rad: float = _f(ge=-1000, le=1000)
     # counts of the digitizer's samples: within a uint16's range
@@ -690,11 +702,16 @@ class OctConfig:
             )
         if not self.display_max_db > self.display_min_db:
             raise ValueError("display_max_db must be above display_min_db")
-        # κ(ν) must at least be a line (κ = c0 + c1·ν); calibration fits a cubic, and 8 terms
-        # (assumed) is already more than a sweep's nonlinearity needs
-        for name in ("klin_coeffs", "sim_klin_coeffs"):
-            if not 2 <= len(getattr(self, name)) <= 8:
-                raise ValueError(f"{name} must hold 2 to 8 coefficients")
+        # κ(ν) must at least be a line (κ = c0 + c1·ν). The calibration fits degree 17 (18 terms)
+        # to the ripple of the sweep; KLIN_MAX_TERMS (24) leaves room for a finer one. The
+        # simulator's polynomial distortion is a smooth one: 8 terms (assumed) are plenty.
+        for name, most in (("klin_coeffs", KLIN_MAX_TERMS), ("sim_klin_coeffs", 8)):
+            if not 2 <= len(getattr(self, name)) <= most:
+                raise ValueError(f"{name} must hold 2 to {most} coefficients")
+        if self.sim_klin_ripple_cycles * 2 != round(self.sim_klin_ripple_cycles * 2):
+            raise ValueError(
+                "sim_klin_ripple_cycles must be whole or half cycles (the sweep's ends stay put)"
+            )
 
     # ---------------------------------------------------------------------------- derived
     @property
@@ -1147,8 +1164,15 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 def builtin_toml() -> dict[str, Any]:
-    text = resources.files("octbot").joinpath("configs/sim.toml").read_text(encoding="utf-8")
-    return tomllib.loads(text)
+    """The built-in simulated rig: sim.toml, then the OCT calibration that `octbot calibrate oct
+    --write` made of its simulated mirrors (sim.toml's own [oct] processing keys are identity,
+    an uncalibrated rig's)."""
+    configs = resources.files("octbot").joinpath("configs")
+    data = tomllib.loads(configs.joinpath("sim.toml").read_text(encoding="utf-8"))
+    calibration = tomllib.loads(
+        configs.joinpath("sim-oct-calibration.toml").read_text(encoding="utf-8")
+    )
+    return _merge(data, calibration)
 
 
 def _check_keys(cls: type, data: dict[str, Any], prefix: str, source: str) -> None:

@@ -6,8 +6,11 @@ Optical Coherence Tomography, 2008, eq. 2.8, balanced detection so the DC is mos
     I_n = offset + S(k_n)·[R_ref + Σ_m A_m·cos(2·k_n·z_m + φ(κ_n))] + noise_n
 
 - k_n: the wavenumber of raw sample n. The swept source is not linear in k over time, so with
-  ν = 2n/(N−1) − 1 the normalized wavenumber is κ_n = κ(ν) (the *true* polynomial,
-  `OctConfig.sim_klin_coeffs`), and k_n = k_c + κ_n·Δk/2 (Δk: the sweep's span);
+  ν = 2n/(N−1) − 1 the normalized wavenumber is κ_n = κ(ν) (`true_kappa`: a sinusoidally driven
+  filter's k(t), a polynomial distortion of it and a ripple, none of them the polynomial that
+  calibration fits), and k_n = k_c + κ_n·r·Δk/2 (Δk: the nominal sweep span, r:
+  `sim_klin_span_ratio`, the true span over the nominal). Each A-scan's sweep is also shifted in
+  time by its own trigger/sample-clock jitter δ_a (samples): k_{a,n} = k(n + δ_a);
 - S(k): the Gaussian source spectrum, 1060 nm centre, 100 nm FWHM (SPEC §1), peak 1;
 - z_m: the optical depth (air-equivalent, mm) of reflector m from the zero-delay plane;
 - A_m = counts_unit·√R_m·(sensitivity roll-off at |z_m|)·(confocal gate)·(anti-alias filter): the
@@ -27,12 +30,13 @@ which alone would be 15 ms per B-scan) at a random offset per A-scan.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from octbot.oct.config import OctConfig
-from octbot.oct.processing import HAVE_NUMBA, kappa_of_raw
+from octbot.oct.processing import HAVE_NUMBA
 
 if HAVE_NUMBA:
     import numba
@@ -55,14 +59,21 @@ if HAVE_NUMBA:
     _ONE = np.float32(1.0)
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
-    def _fringes_numba(two_dk, phi, depth, theta0, amp, acc_out):  # type: ignore[no-untyped-def]
-        # acc_out[a, s] = Σ_c amp[a,c]·cos(theta0[a,c] + two_dk[s]·depth[a,c] + phi[s])
+    def _fringes_numba(two_dk, phi, d_two_dk, d_phi, shift, depth, theta0, amp, acc_out,
+                       k_row, p_row):  # type: ignore[no-untyped-def]
+        # acc_out[a, s] = Σ_c amp[a,c]·cos(theta0[a,c] + K_a[s]·depth[a,c] + P_a[s]) with this
+        # A-scan's jittered sweep K_a = two_dk + shift[a]·d_two_dk, P_a = phi + shift[a]·d_phi
+        # (first order in the shift: the second-order term, k''·δ²/2, is < 1e-6 rad at 7 mm for
+        # δ ≤ 0.2 samples). Built once per A-scan into k_row, p_row: the reflector loop is unchanged.
         n_a, n_c = depth.shape
         n_s = two_dk.shape[0]
         for a in range(n_a):
             acc = acc_out[a]
+            sh = shift[a]
             for s in range(n_s):
                 acc[s] = 0.0
+                k_row[s] = two_dk[s] + sh * d_two_dk[s]
+                p_row[s] = phi[s] + sh * d_phi[s]
             for c in range(n_c):
                 A = amp[a, c]
                 if A == 0.0:
@@ -70,7 +81,7 @@ if HAVE_NUMBA:
                 d = depth[a, c]
                 t0 = theta0[a, c]
                 for s in range(n_s):
-                    x = t0 + two_dk[s] * d + phi[s]
+                    x = t0 + k_row[s] * d + p_row[s]
                     q = x * _INV_2PI
                     r = q - np.floor(q + _HALF)
                     y = r * _2PI
@@ -105,9 +116,7 @@ class SpectralModel:
         self.cfg = cfg
         n = cfg.samples_per_ascan
         self.samples = n
-        self.kappa = kappa_of_raw(cfg.sim_klin_coeffs, n)  # true normalized k of each sample
-        if not np.all(np.diff(self.kappa) > 0):
-            raise ValueError(f"sim_klin_coeffs {cfg.sim_klin_coeffs} are not monotonic")
+        self.kappa = true_kappa(cfg)  # true normalized k of each sample (re the nominal span)
         self.k_c = cfg.center_k_per_mm
         dk = self.kappa * cfg.sweep_k_span_per_mm / 2  # k_n − k_c (1/mm)
         self.k_mm = self.k_c + dk
@@ -115,6 +124,12 @@ class SpectralModel:
         phi = cfg.sim_dispersion_c2_rad * self.kappa**2 + cfg.sim_dispersion_c3_rad * self.kappa**3
         self.two_dk = (2 * dk).astype(np.float32)
         self.phi = phi.astype(np.float32)
+        # their derivatives per raw sample, for each A-scan's jittered sweep k(n + δ_a)
+        self.d_two_dk = np.gradient(2 * dk).astype(np.float32)
+        self.d_phi = np.gradient(phi).astype(np.float32)
+        self.jitter_samples = cfg.sim_klin_jitter_samples
+        # a stream of its own, so that the jitter leaves the noise draws as they were
+        self.jitter_rng = np.random.default_rng(np.random.SeedSequence([seed, 0x717E]))
         self.env = env.astype(np.float32)
         # background: the receiver's offset, the residual reference spectrum, and a stray
         # reflection inside the interferometer (a fixed fringe in every A-scan)
@@ -130,6 +145,13 @@ class SpectralModel:
         self.bank = rng.standard_normal(NOISE_BANK + n, dtype=np.float32)
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD161]))
         self.top = np.float32(cfg.adc_max)
+
+    def sweep_shifts(self, ascans: int) -> NDArray[np.float32]:
+        """Each A-scan's sweep timing error δ_a (raw samples, Gaussian, rms
+        `sim_klin_jitter_samples`): the trigger / sample-clock jitter between sweeps."""
+        if self.jitter_samples == 0:
+            return np.zeros(ascans, dtype=np.float32)
+        return (self.jitter_samples * self.jitter_rng.standard_normal(ascans)).astype(np.float32)
 
     # ----------------------------------------------------------------------------- amplitudes
     def depth_factor(self, depth_mm: NDArray) -> NDArray:
@@ -167,8 +189,12 @@ class SpectralModel:
         d32 = depth.astype(np.float32)
         offsets = self.rng.integers(0, NOISE_BANK, size=n_a).astype(np.int64)
         acc = np.empty((n_a, self.samples), dtype=np.float32)
+        shift = self.sweep_shifts(n_a)
         if HAVE_NUMBA:
-            _fringes_numba(self.two_dk, self.phi, d32, theta0, amp, acc)
+            k_row = np.empty(self.samples, dtype=np.float32)
+            p_row = np.empty(self.samples, dtype=np.float32)
+            _fringes_numba(self.two_dk, self.phi, self.d_two_dk, self.d_phi, shift, d32, theta0,
+                           amp, acc, k_row, p_row)
             _quantize_numba(acc, self.env, self.base, self.sigma, self.bank, offsets, self.top,
                             out)
         else:  # pragma: no cover - numpy fallback, slow
@@ -176,7 +202,9 @@ class SpectralModel:
             for c in range(depth.shape[1]):
                 rows = amp[:, c] != 0
                 if np.any(rows):
-                    x = theta0[rows, c, None] + self.two_dk * d32[rows, c, None] + self.phi
+                    sh = shift[rows, None]
+                    x = (theta0[rows, c, None] + (self.two_dk + sh * self.d_two_dk)
+                         * d32[rows, c, None] + self.phi + sh * self.d_phi)
                     acc[rows] += amp[rows, c, None] * np.cos(x)
             noise = self.bank[offsets[:, None] + np.arange(self.samples)]
             v = np.floor(self.base + self.env * acc + self.sigma * noise + 0.5)
@@ -192,10 +220,39 @@ class SpectralModel:
         return self.synthesize(depth, amp)
 
 
+def true_kappa(cfg: OctConfig) -> NDArray[np.float64]:
+    """The simulated source's true normalized wavenumber κ(ν) of each raw sample, in units of the
+    nominal half-span (κ = ±r at the sweep's ends, r = `sim_klin_span_ratio`):
+
+        s(ν) = sin(α·ν)/sin(α)                  a filter driven sinusoidally (α: drive phase at the
+                                                sweep's end; a MEMS tunable filter's k follows its
+                                                drive, k ∝ sin ωt, over part of each period)
+        κ(ν) = r·[P(s(ν)) + a·sin(π·c·(ν + 1))]  P: `sim_klin_coeffs`, a polynomial distortion;
+                                                the ripple (a: amplitude, c: cycles per sweep)
+
+    Neither s nor the ripple is a polynomial: calibration must fit, not re-find, them."""
+    n = cfg.samples_per_ascan
+    nu = np.linspace(-1.0, 1.0, n)
+    alpha = cfg.sim_klin_drive_rad
+    s = np.sin(alpha * nu) / math.sin(alpha) if alpha > 0 else nu
+    ripple = cfg.sim_klin_ripple_samples * 2.0 / (n - 1)  # samples → κ units (2/(N−1) per sample)
+    kappa = np.polynomial.polynomial.polyval(s, np.asarray(cfg.sim_klin_coeffs, dtype=float))
+    kappa = cfg.sim_klin_span_ratio * (
+        kappa + ripple * np.sin(math.pi * cfg.sim_klin_ripple_cycles * (nu + 1.0))
+    )
+    if not np.all(np.diff(kappa) > 0):
+        raise ValueError(
+            f"the simulated sweep (sim_klin_coeffs {cfg.sim_klin_coeffs}, drive "
+            f"{alpha} rad, ripple {cfg.sim_klin_ripple_samples} samples) is not monotonic"
+        )
+    return kappa
+
+
 def mirror_pair(
-    cfg: OctConfig, depths_mm: tuple[float, float] = (1.2, 3.2), seed: int = 0
-) -> tuple[NDArray[np.uint16], NDArray[np.uint16]]:
-    """Two simulated mirror measurements at two depths, as `oct.calibration.calibrate_oct` takes
-    them from the rig (the mirror, or the reference arm, moved in between)."""
+    cfg: OctConfig, depths_mm: Sequence[float] = (1.2, 3.2), seed: int = 0
+) -> tuple[NDArray[np.uint16], ...]:
+    """Simulated mirror measurements at these optical depths, as `oct.calibration.calibrate_oct`
+    takes them from the rig: the reference arm moved between them by the depths' differences (the
+    known displacements that set the depth scale)."""
     model = SpectralModel(cfg, seed)
-    return model.mirror(depths_mm[0]), model.mirror(depths_mm[1])
+    return tuple(model.mirror(float(d)) for d in depths_mm)
