@@ -140,6 +140,17 @@ def test_calibrate_oct_recovers_the_simulated_engine_into_a_config(tmp_path: Pat
     assert c.oct.workers == 1  # kept
     truth = c.oct.sim_dispersion_c2_rad
     assert abs(c.oct.dispersion_c2_rad - truth) < 0.3  # found again, not left at 0.0
+    assert len(c.oct.klin_coeffs) == 16  # the degree-15 k-linearization, written in full
+    # the depth scale, measured from the mirror's known displacement, is reported with its unit
+    assert "um/pixel from the mirror displacement" in r.stderr
+    # recorded mirrors need their positions: the depth scale comes from them
+    import numpy as np
+
+    np.save(tmp_path / "a.npy", np.zeros((2, 2752), np.uint16))
+    r = subprocess.run([*OCTBOT, "calibrate", "oct", "--config", str(f), "--mirror",
+                        str(tmp_path / "a.npy"), str(tmp_path / "a.npy")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--mirror-mm" in r.stderr, r.stderr
 
 
 def test_every_bench_prints_its_bench_name() -> None:

@@ -64,7 +64,8 @@ if HAVE_NUMBA:
         # acc_out[a, s] = Σ_c amp[a,c]·cos(theta0[a,c] + K_a[s]·depth[a,c] + P_a[s]) with this
         # A-scan's jittered sweep K_a = two_dk + shift[a]·d_two_dk, P_a = phi + shift[a]·d_phi
         # (first order in the shift: the second-order term, k''·δ²/2, is < 1e-6 rad at 7 mm for
-        # δ ≤ 0.2 samples). Built once per A-scan into k_row, p_row: the reflector loop is unchanged.
+        # δ ≤ 0.2 samples). Built once per A-scan into k_row, p_row; the reflector loop is as it
+        # was.
         n_a, n_c = depth.shape
         n_s = two_dk.shape[0]
         for a in range(n_a):
