@@ -59,13 +59,13 @@ if HAVE_NUMBA:
     _ONE = np.float32(1.0)
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
-    def _fringes_numba(two_dk, phi, d_two_dk, d_phi, shift, depth, theta0, amp, acc_out,
-                       k_row, p_row):  # type: ignore[no-untyped-def]
-        # acc_out[a, s] = Σ_c amp[a,c]·cos(theta0[a,c] + K_a[s]·depth[a,c] + P_a[s]) with this
-        # A-scan's jittered sweep K_a = two_dk + shift[a]·d_two_dk, P_a = phi + shift[a]·d_phi
-        # (first order in the shift: the second-order term, k''·δ²/2, is < 1e-6 rad at 7 mm for
-        # δ ≤ 0.2 samples). Built once per A-scan into k_row, p_row; the reflector loop is as it
-        # was.
+    def _fringes_numba(two_dk, phi, d_two_dk, shift, depth, theta0, amp, acc_out,
+                       k_row):  # type: ignore[no-untyped-def]
+        # acc_out[a, s] = Σ_c amp[a,c]·cos(theta0[a,c] + K_a[s]·depth[a,c] + phi[s]) with this
+        # A-scan's jittered sweep K_a = two_dk + shift[a]·d_two_dk (first order in the shift: the
+        # second-order term, k''·δ²/2, is < 2e-5 rad at 7 mm for δ ≤ 0.2 samples). Built once per
+        # A-scan into k_row; the reflector loop is as it was. The dispersion's shift, δ·dφ/dn, is
+        # left out: 2e-3 rad rms for the rig's 24 rad and δ = 0.05, beneath the noise's phase.
         n_a, n_c = depth.shape
         n_s = two_dk.shape[0]
         for a in range(n_a):
@@ -73,8 +73,8 @@ if HAVE_NUMBA:
             sh = shift[a]
             for s in range(n_s):
                 acc[s] = 0.0
+            for s in range(n_s):
                 k_row[s] = two_dk[s] + sh * d_two_dk[s]
-                p_row[s] = phi[s] + sh * d_phi[s]
             for c in range(n_c):
                 A = amp[a, c]
                 if A == 0.0:
@@ -82,7 +82,7 @@ if HAVE_NUMBA:
                 d = depth[a, c]
                 t0 = theta0[a, c]
                 for s in range(n_s):
-                    x = t0 + k_row[s] * d + p_row[s]
+                    x = t0 + k_row[s] * d + phi[s]
                     q = x * _INV_2PI
                     r = q - np.floor(q + _HALF)
                     y = r * _2PI
@@ -125,9 +125,8 @@ class SpectralModel:
         phi = cfg.sim_dispersion_c2_rad * self.kappa**2 + cfg.sim_dispersion_c3_rad * self.kappa**3
         self.two_dk = (2 * dk).astype(np.float32)
         self.phi = phi.astype(np.float32)
-        # their derivatives per raw sample, for each A-scan's jittered sweep k(n + δ_a)
+        # its derivative per raw sample, for each A-scan's jittered sweep k(n + δ_a)
         self.d_two_dk = np.gradient(2 * dk).astype(np.float32)
-        self.d_phi = np.gradient(phi).astype(np.float32)
         self.jitter_samples = cfg.sim_klin_jitter_samples
         # a stream of its own, so that the jitter leaves the noise draws as they were
         self.jitter_rng = np.random.default_rng(np.random.SeedSequence([seed, 0x717E]))
@@ -193,9 +192,8 @@ class SpectralModel:
         shift = self.sweep_shifts(n_a)
         if HAVE_NUMBA:
             k_row = np.empty(self.samples, dtype=np.float32)
-            p_row = np.empty(self.samples, dtype=np.float32)
-            _fringes_numba(self.two_dk, self.phi, self.d_two_dk, self.d_phi, shift, d32, theta0,
-                           amp, acc, k_row, p_row)
+            _fringes_numba(self.two_dk, self.phi, self.d_two_dk, shift, d32, theta0, amp, acc,
+                           k_row)
             _quantize_numba(acc, self.env, self.base, self.sigma, self.bank, offsets, self.top,
                             out)
         else:  # pragma: no cover - numpy fallback, slow
@@ -205,7 +203,7 @@ class SpectralModel:
                 if np.any(rows):
                     sh = shift[rows, None]
                     x = (theta0[rows, c, None] + (self.two_dk + sh * self.d_two_dk)
-                         * d32[rows, c, None] + self.phi + sh * self.d_phi)
+                         * d32[rows, c, None] + self.phi)
                     acc[rows] += amp[rows, c, None] * np.cos(x)
             noise = self.bank[offsets[:, None] + np.arange(self.samples)]
             v = np.floor(self.base + self.env * acc + self.sigma * noise + 0.5)
