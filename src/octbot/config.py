@@ -625,7 +625,7 @@ class OctConfig:
     # k-linearization: the normalized wavenumber κ ∈ [−1, 1] of raw sample n, as a polynomial in
     # ν = 2n/(N−1) − 1 (ascending powers, up to degree KLIN_MAX_TERMS − 1). From `octbot calibrate
     # oct`; identity [0, 1] before calibration. Each |coefficient| ≤ 10: κ and ν both span
-    # [−1, 1]; the simulated rig's degree-17 fit has none above 2.
+    # [−1, 1]; the simulated rig's degree-15 fit has none above 1.1.
     klin_coeffs: tuple[float, ...] = _f(ge=-10, le=10)
     # dispersion compensation φ(κ) = c2·κ² + c3·κ³ (rad) on the linear-k grid; from calibration,
     # 0 before it (±1000 rad: assumed, ≈40 × the simulated rig's 24 rad, beyond any glass in an
@@ -702,7 +702,7 @@ class OctConfig:
             )
         if not self.display_max_db > self.display_min_db:
             raise ValueError("display_max_db must be above display_min_db")
-        # κ(ν) must at least be a line (κ = c0 + c1·ν). The calibration fits degree 17 (18 terms)
+        # κ(ν) must at least be a line (κ = c0 + c1·ν). The calibration fits degree 15 (16 terms)
         # to the ripple of the sweep; KLIN_MAX_TERMS (24) leaves room for a finer one. The
         # simulator's polynomial distortion is a smooth one: 8 terms (assumed) are plenty.
         for name, most in (("klin_coeffs", KLIN_MAX_TERMS), ("sim_klin_coeffs", 8)):
