@@ -16,9 +16,15 @@ import pytest
 OCTBOT = [sys.executable, "-m", "octbot"]
 
 
-def test_serve_headless_runs_and_stops_after_its_duration() -> None:
+def test_serve_headless_runs_and_stops_after_its_duration(tmp_path: Path) -> None:
+    # the staleness limits of waiting.stall_tolerant: the first `serve` of a fresh CI clone once
+    # stalled ≈ 50 ms at start (cold files), which latched stale feedback; a warm-up inside the
+    # loop (seconds of compilation) still shows as a fault under these limits
+    cfg = tmp_path / "tolerant.toml"
+    cfg.write_text("[control]\nrobot_stale_after_s = 0.5\n[daemon]\nwatchdog_cycles = 250\n"
+                   "[safety]\nfollowing_window_s = 1.0\n")
     r = subprocess.run(
-        [*OCTBOT, "serve", "--headless", "--duration", "3"],
+        [*OCTBOT, "serve", "--headless", "--duration", "3", "--config", str(cfg)],
         capture_output=True,
         text=True,
         timeout=60,
