@@ -61,6 +61,10 @@ OFFSET = Intrinsics.from_hfov(640, 512, 40.0)  # the 13E4C's 1280 × 1024 is bey
 GREEN_LUMA = round(0.587 * 255)  # viky's ball on serial "1" is pure green (0, 255, 0)
 CONNECT_S = 10.0
 
+# What a loaded 2-core CI machine may add to a wall-clock wait (a stall of a few hundred ms has
+# been seen, tests/waiting.py): an upper bound on a timeout's firing allows this much.
+STALL_S = 1.0
+
 
 def backend(**changes: object) -> config.GenicamBackend:
     cfg = config.replace(BASE, rig={"pupil_cameras": {**BACKEND, **changes}})
@@ -257,7 +261,8 @@ async def test_a_camera_that_stops_times_out_and_closes() -> None:
                 await asyncio.wait_for(cam.read(), 5.0)
         elapsed = time.monotonic() - t0
         assert str(info.value) == "pupil_inline: no frame for 0.3 s"
-        assert 0.3 <= elapsed < 1.0
+        # never before the timeout; after it within STALL_S, what a loaded CI machine may add
+        assert 0.3 <= elapsed < 0.3 + STALL_S
     # everything was released: the same camera opens again and streams
     async with connected(cam):
         assert (await cam.read()).pixels.shape == INLINE.shape
@@ -295,7 +300,7 @@ async def test_a_cancelled_read_then_close_releases_within_its_bound() -> None:
     read.cancel()
     t0 = time.monotonic()
     await asyncio.wait_for(cam.close(), 5.0)
-    assert time.monotonic() - t0 < 0.3 + 0.5 + 0.5
+    assert time.monotonic() - t0 < 0.3 + 0.5 + STALL_S
     assert read.cancelled()
     assert not system.loaded and cam.image_acquirer is None
     await cam.close()  # a second close is nothing
@@ -322,25 +327,38 @@ async def test_a_slow_consumer_counts_the_frames_it_missed() -> None:
 async def test_waiting_for_frames_leaves_other_threads_running() -> None:
     # genicam's bindings hold the GIL inside EventGetData: a fetch that waited there would hold
     # up every other thread for its whole wait (measured: 1 ms sleeps took 7-10 ms at the
-    # median). The driver polls, so another thread's 1 ms sleeps stay near 1 ms (1.2 ms at the
-    # median on an idle 2-core machine); 4 ms leaves room for a loaded one.
+    # median). The driver polls, so another thread's 1 ms sleeps stay near what they take with
+    # no camera at all, measured first in the same test (1.2 ms at the median on an idle 2-core
+    # machine): the bound is that baseline plus 3 ms, below the blocking wait's 6 ms and more.
     system = GenicamSystem(backend(inline_fps=20.0), LoopClock())  # the worker mostly waits
     cam = system.camera("inline", INLINE)
-    gaps_s: list[float] = []
-    done = threading.Event()
 
-    def sleeper() -> None:
-        last = time.perf_counter()
-        while not done.is_set():
-            time.sleep(0.001)
-            now = time.perf_counter()
-            gaps_s.append(now - last)
-            last = now
+    def start_sleeper() -> tuple[list[float], threading.Event, threading.Thread]:
+        gaps_s: list[float] = []
+        done = threading.Event()
 
-    async with connected(cam):
-        await cam.read()
+        def sleeper() -> None:
+            last = time.perf_counter()
+            while not done.is_set():
+                time.sleep(0.001)
+                now = time.perf_counter()
+                gaps_s.append(now - last)
+                last = now
+
         thread = threading.Thread(target=sleeper)
         thread.start()
+        return gaps_s, done, thread
+
+    def median(xs: list[float]) -> float:
+        return sorted(xs)[len(xs) // 2]
+
+    base, done, thread = start_sleeper()  # the baseline: the same thread, no camera
+    await wait_for_async(lambda: len(base) >= 200, 10.0, "200 baseline sleeps")
+    done.set()
+    thread.join(5.0)
+    async with connected(cam):
+        await cam.read()
+        gaps_s, done, thread = start_sleeper()
         try:
             for _ in range(8):  # 0.4 s of waiting for frames
                 await asyncio.wait_for(cam.read(), 5.0)
@@ -348,7 +366,7 @@ async def test_waiting_for_frames_leaves_other_threads_running() -> None:
             done.set()
             thread.join(5.0)
     assert len(gaps_s) > 20
-    assert sorted(gaps_s)[len(gaps_s) // 2] < 4e-3
+    assert median(gaps_s) < median(base) + 3e-3
 
 
 async def test_one_producer_one_system_per_process() -> None:

@@ -388,16 +388,24 @@ async def test_deprojection_on_the_stream_intrinsics_the_driver_reads() -> None:
 
 
 # ------------------------------------------------------------------------------- playback
-async def test_rendered_head_live_recorded_replayed_tracks_the_same(tmp_path: Path) -> None:
+def _rendered_head(frames: int, seed: int) -> tuple[Camera, list[Any]]:
+    """The left eye camera as configured and `frames` renders of the head drifting 1 mm a frame
+    sideways and 0.5 mm up (IR and depth, as a D415 delivers them)."""
     from octbot.sim.calibration_sim import eye_camera
     from octbot.sim.render_eye import EyeCameraRenderer
-    from octbot.tracking.eye import EyeTracker
 
     cfg = config.load()
     eye_cam = eye_camera(cfg, "left", cfg.sim.image)
-    renderer = EyeCameraRenderer(eye_cam, cfg.sim.image, np.random.default_rng(0))
+    renderer = EyeCameraRenderer(eye_cam, cfg.sim.image, np.random.default_rng(seed))
     head = np.array(cfg.sim.head.position_mm)
-    shots = [renderer.render(head + np.array([0.0, 1.0 * k, 0.5 * k])) for k in range(4)]
+    return eye_cam, [renderer.render(head + np.array([0.0, 1.0 * n, 0.5 * n]))
+                     for n in range(frames)]
+
+
+async def test_rendered_head_live_recorded_replayed_tracks_the_same(tmp_path: Path) -> None:
+    from octbot.tracking.eye import EyeTracker
+
+    eye_cam, shots = _rendered_head(4, seed=0)
     k = eye_cam.intrinsics
     path = str(tmp_path / "left.db3")
 
@@ -493,8 +501,10 @@ async def test_device_removed_is_a_fault_at_the_next_read(tmp_path: Path) -> Non
     path = str(tmp_path / "gone.db3")
     record_db3(path, "L415", K, frames=3)
     ctx = rs.context()
+    # a long frame timeout: the removal must end the read at once, not the timeout
     cam = RealSenseCamera(
-        "eye_camera_left", backend(playback_left=path), "left", PreciseClock(), K, context=ctx
+        "eye_camera_left", backend(playback_left=path, timeout_s=5.0), "left", PreciseClock(), K,
+        context=ctx,
     )
     async with cam:
         assert (await cam.read()).seq == 1
@@ -505,7 +515,7 @@ async def test_device_removed_is_a_fault_at_the_next_read(tmp_path: Path) -> Non
                 await cam.read()
         assert not isinstance(e.value, PlaybackEnded)
         assert str(e.value) == (f"eye_camera_left: playback {path} (Intel RealSense D415) removed")
-        assert time.monotonic() - t0 < TIMEOUT_S  # at once, not after the timeout
+        assert time.monotonic() - t0 < 5.0  # at once, not after the timeout
 
 
 # ------------------------------------------------------------------------------- check
@@ -548,16 +558,11 @@ async def test_the_daemons_eye_camera_task_tracks_a_replay_as_it_tracked_live(
     `RealSenseCamera` and the eye camera's tracker task (both eyes, frame checks, the worker
     thread), recorded while live; the recording played back through a new camera and task
     publishes the same estimates, to the last bit, with the same timestamps."""
-    from octbot.sim.calibration_sim import eye_camera
-    from octbot.sim.render_eye import EyeCameraRenderer
     from octbot.state import SharedState
     from octbot.tracking.camera_tasks import EyeCameraTask, eye_camera_pose
 
     cfg = config.load()
-    eye_cam = eye_camera(cfg, "left", cfg.sim.image)
-    renderer = EyeCameraRenderer(eye_cam, cfg.sim.image, np.random.default_rng(1))
-    head = np.array(cfg.sim.head.position_mm)
-    shots = [renderer.render(head + np.array([0.0, 1.0 * n, 0.5 * n])) for n in range(5)]
+    eye_cam, shots = _rendered_head(5, seed=1)
     k = eye_cam.intrinsics
     path = str(tmp_path / "left.db3")
     clock = LoopClock()

@@ -190,12 +190,13 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
 
                 return OctProcess(cfg, state, alazar_process_digitizer,
                                   live=cfg.daemon.oct_live, realtime=realtime)
-            from octbot.clock import PreciseClock
             from octbot.hw.alazar import AlazarDigitizer
             from octbot.oct.digitizer_source import DigitizerSource
             from octbot.oct.service import OctService
 
-            source = DigitizerSource(AlazarDigitizer(card, PreciseClock()), card.timeout_s,
+            # the daemon's own clock: the engine's thread reads it (real time only, so it is
+            # PreciseClock, readable from any thread)
+            source = DigitizerSource(AlazarDigitizer(card, clock), card.timeout_s,
                                      samples_per_ascan=cfg.oct.samples_per_ascan)
             return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live)
 

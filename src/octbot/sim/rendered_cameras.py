@@ -187,9 +187,6 @@ class RenderedCamera(SimDevice):
             await self._ready.wait()
         return self._buffer.popleft()
 
-    async def run(self, state: object) -> None:  # pragma: no cover - a camera is read, not run
-        raise TypeError("a camera is read by its tracker task (tracking/camera_tasks.py)")
-
 
 class RenderedEyeCamera(RenderedCamera):
     """A rendered D415: 848 × 480 IR and depth of the simulated head, the scanner in front of it

@@ -67,6 +67,13 @@ class Offload:
             self._pool = None
 
 
+async def _processing_time(clock: Clock, seconds: float) -> None:
+    """In virtual time the tracking took no time at all: sleep the rig's processing time, so that
+    what it gives is used as late as on the rig. On the real clock the work took its own time."""
+    if clock.virtual and seconds > 0:
+        await clock.sleep_until(clock.now() + seconds)
+
+
 def _still_frozen(was_frozen: bool, verdict: Verdict) -> bool:
     """A camera is frozen from its `frozen_after_frames`-th repeat until a good frame."""
     if verdict.frozen:
@@ -182,8 +189,7 @@ class EyeCameraTask(AsyncContext):
                 self.other_tracker.reset()
                 self.last = EyeTrack("lost", reason=verdict.problem)
                 est = EyeEstimate(frame.t_s, self.side, None, None)
-            if self.clock.virtual and self.virtual_processing_s > 0:
-                await self.clock.sleep_until(self.clock.now() + self.virtual_processing_s)
+            await _processing_time(self.clock, self.virtual_processing_s)
             slot.put(est, self.clock.now())
             if self.log is not None:
                 self.log.append((est, tool))
@@ -278,27 +284,29 @@ class PupilCamerasTask(AsyncContext):
         frozen = [k for k, v in self.frozen.items() if v]
         health.fault = f"{self.name}: {' and '.join(frozen)} camera frozen" if frozen else None
 
+    async def _next_frame(self, which: str, health: DeviceHealth) -> tuple[Frame, Verdict]:
+        """The `which` camera's next frame that is not late, checked and counted."""
+        camera, checks = ((self.inline, self.inline_checks) if which == "inline"
+                          else (self.offset, self.offset_checks))
+        while True:
+            frame = await camera.read()
+            verdict = checks.check(frame)
+            self._note(health, which, verdict)
+            if not verdict.late:  # a late one is history: the next is already on its way
+                return frame, verdict
+
     async def _offset_camera(self, health: DeviceHealth) -> None:
         while True:
-            frame = await self.offset.read()
-            verdict = self.offset_checks.check(frame)
-            self._note(health, "offset", verdict)
-            if verdict.late:
-                continue
-            if self.clock.virtual and self.virtual_processing_s > 0:
-                # the depth is used from when the frame's processing is done
-                await self.clock.sleep_until(self.clock.now() + self.virtual_processing_s)
+            frame, verdict = await self._next_frame("offset", health)
+            # the depth is used from when the frame's processing is done
+            await _processing_time(self.clock, self.virtual_processing_s)
             if verdict.problem is None:
                 await self.offload(lambda f=frame: self._offset(f.t_s, f.pixels))
 
     async def _inline_camera(self, state: SharedState, health: DeviceHealth) -> None:
         nan3 = np.full(3, np.nan)
         while True:
-            frame = await self.inline.read()
-            verdict = self.inline_checks.check(frame)
-            self._note(health, "inline", verdict)
-            if verdict.late:
-                continue
+            frame, verdict = await self._next_frame("inline", health)
             if verdict.problem is None:
                 expected = self.expected_mm(state)
                 res = await self.offload(
@@ -306,8 +314,7 @@ class PupilCamerasTask(AsyncContext):
                 )
             else:
                 res = PupilResult(frame.t_s, "lost", reason=verdict.problem)
-            if self.clock.virtual and self.virtual_processing_s > 0:
-                await self.clock.sleep_until(self.clock.now() + self.virtual_processing_s)
+            await _processing_time(self.clock, self.virtual_processing_s)
             self.last = res
             pos = res.position_mm if res.position_mm is not None else nan3
             state.pupil.put(PupilEstimate(res.t_s, res.status == "found", pos), self.clock.now())
