@@ -32,8 +32,18 @@ def test_builtin_config_has_the_spec_keys(cfg: config.Config) -> None:
 
 
 def test_the_repo_config_file_is_the_packaged_one() -> None:
+    """configs/sim.toml is the packaged sim.toml: the built-in rig but for the OCT calibration,
+    which the built-in rig reads over it (configs/sim-oct-calibration.toml) and the file leaves
+    at identity, as an uncalibrated rig has it."""
     repo = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
-    assert config.load(repo) == config.load()
+    from_file, builtin = config.load(repo), config.load()
+    keys = ("klin_coeffs", "dispersion_c2_rad", "dispersion_c3_rad")
+    assert (from_file.oct.klin_coeffs, from_file.oct.dispersion_c2_rad,
+            from_file.oct.dispersion_c3_rad) == ((0.0, 1.0), 0.0, 0.0)
+    assert builtin.oct.klin_coeffs != from_file.oct.klin_coeffs
+    identity = {k: getattr(from_file.oct, k) for k in keys}
+    assert dataclasses.replace(builtin, oct=dataclasses.replace(builtin.oct, **identity),
+                               source=from_file.source) == from_file
 
 
 def test_partial_file_overrides_only_its_keys(tmp_path: Path) -> None:
@@ -188,7 +198,7 @@ def test_every_oct_number_has_bounds(cls: type) -> None:
 
 
 def test_klin_coefficients_must_be_a_polynomial(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="klin_coeffs must hold 2 to 8"):
+    with pytest.raises(ConfigError, match="klin_coeffs must hold 2 to 24"):
         _load_text(tmp_path, "[oct]\nklin_coeffs = [1.0]\n")
 
 

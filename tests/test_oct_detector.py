@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from octbot.oct import config as oct_config
+from octbot.oct import psf
 from octbot.oct.processing import HAVE_NUMBA, Processor
 from octbot.sim import spectra as S
 
@@ -99,9 +100,7 @@ def test_reflector_beyond_the_window_folds_back():
     With a sweep linear in k and no dispersion the fold is exact; on the default (nonlinear k,
     dispersion) sweep the folded fringe's phase is conjugated and chirped in k, so its image
     smears, as on a rig without a k-clock (not asserted here: that is the calibration's side)."""
-    cfg = dataclasses.replace(CFG, sim_klin_coeffs=(0.0, 1.0), klin_coeffs=(0.0, 1.0),
-                              sim_dispersion_c2_rad=0.0, sim_dispersion_c3_rad=0.0,
-                              dispersion_c2_rad=0.0, dispersion_c3_rad=0.0)
+    cfg = psf.linear_sweep(CFG)
     model = S.SpectralModel(cfg, seed=7)
     proc = Processor(cfg)
     bg = model.base.astype(float)

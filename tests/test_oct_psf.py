@@ -13,7 +13,7 @@ from octbot.oct import processing as P
 from octbot.oct import psf
 
 CFG = oct_config.default()
-LINEAR_K = dataclasses.replace(CFG, klin_coeffs=(0.0, 1.0), sim_klin_coeffs=(0.0, 1.0))
+LINEAR_K = psf.linear_sweep(CFG)
 
 
 @pytest.mark.parametrize("depth_mm", np.round(np.linspace(0.3, 7.1, 10), 2))
@@ -53,12 +53,14 @@ def table() -> dict:
     return psf.pipeline_psf_table(CFG)
 
 
-def test_pipeline_rolloff_is_the_sources(table: dict):
-    # measured (issue 12): −6 dB at 7.01 mm through the pipeline, −0.92 dB/mm; the config's source
-    # roll-off alone is −6 dB at 7.0 mm. Before (keys4 on 3072 points): 5.40 mm, −1.62 dB/mm.
-    assert table["rolloff_6db_mm"] == pytest.approx(CFG.sim_rolloff_6db_mm, abs=0.15)
-    # the model's own peak at 7 mm re 0.5 mm: −6.02·(49 − 0.25)/49 = −5.99 dB
-    assert table["peak_db_re_0p5mm"]["7"] == pytest.approx(-5.99, abs=0.2)
+def test_pipeline_rolloff_is_the_models(table: dict):
+    """Through the pipeline the roll-off is the simulated physics' (the source's coherence ×
+    the receiver's low-pass), and nothing else: the resampler and the FFT add no loss. The
+    config's `sim_rolloff_6db_mm` is the source alone; the receiver takes the −6 dB point in."""
+    for depth, db in table["peak_db_re_0p5mm"].items():
+        assert db == pytest.approx(table["model_peak_db_re_0p5mm"][depth], abs=0.2), depth
+    assert table["rolloff_6db_mm"] == pytest.approx(table["model_rolloff_6db_mm"], abs=0.1)
+    assert table["model_rolloff_6db_mm"] < CFG.sim_rolloff_6db_mm  # the receiver's share
 
 
 def test_pipeline_fwhm_is_the_theoretical_amplitude_fwhm(table: dict):
@@ -69,4 +71,5 @@ def test_pipeline_fwhm_is_the_theoretical_amplitude_fwhm(table: dict):
 
 def test_the_old_resampler_fails_the_rolloff_test():
     old = psf.pipeline_psf_table(dataclasses.replace(CFG, fft_length=3072), resampler="keys4")
-    assert old["rolloff_6db_mm"] < CFG.sim_rolloff_6db_mm - 1.0  # measured 5.40 mm
+    new = psf.pipeline_psf_table(CFG)
+    assert old["rolloff_6db_mm"] < new["rolloff_6db_mm"] - 0.4

@@ -239,7 +239,9 @@ class SpectralModel:
     """The simulated engine's fixed per-sample tables (true k of each sample, source spectrum,
     dispersion mismatch, background, noise) and the synthesis of raw A-scans from reflectors."""
 
-    def __init__(self, cfg: OctConfig, seed: int = 0) -> None:
+    def __init__(self, cfg: OctConfig, seed: int = 0, noise: bool = True) -> None:
+        """`noise=False`: no shot, receiver or RIN noise (the 12-bit rounding stays), for
+        measuring what the processing itself does (`oct.psf`)."""
         self.cfg = cfg
         n = cfg.samples_per_ascan
         self.samples = n
@@ -270,6 +272,8 @@ class SpectralModel:
         self.sigma = np.sqrt(
             b.receiver_counts**2 + b.shot_counts**2 * env + b.rin_counts**2 * env**2
         ).astype(np.float32)
+        if not noise:
+            self.sigma[:] = 0
         # counter-based noise: each acquisition takes the next 2⁴⁰ counter values of this seed's
         # stream, so no two acquisitions (up to 2²⁴ of them) share noise
         seq = np.random.SeedSequence([seed, 0x5EC7])
