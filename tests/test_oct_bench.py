@@ -6,12 +6,22 @@ from octbot.bench import oct as bench_oct
 
 
 def test_bench_reports_its_figures():
-    result = bench_oct.run(seconds=0.4)
+    # a short run: 32 MiB of input instead of 512 (leaving the cache is not what is tested here)
+    result = bench_oct.run(seconds=0.4, pool_mb=32, volume_bscans=8)
     assert result["bench"] == "oct"
-    for key in ("ascans_per_s", "bscan_ms_median", "fft_only_ascans_per_s", "ratio_to_fft"):
+    for key in ("ascans_per_s", "bscan_ms_median", "fft_only_ascans_per_s", "ratio_to_fft",
+                "engine_ascans_per_s", "engine_fraction_of_fft", "engine_fraction_of_kernel",
+                "volume_s", "volume_acquisition_s"):
         assert result[key] > 0, key
     ratio = result["ascans_per_s"] / result["fft_only_ascans_per_s"]
     assert abs(result["ratio_to_fft"] - ratio) < 2e-3
+    fraction = result["engine_ascans_per_s"] / result["fft_only_ascans_per_s"]
+    assert abs(result["engine_fraction_of_fft"] - fraction) < 2e-3
+    assert result["volume_bscans"] == 8 and result["volume_complete"]
+    assert result["volume_acquisition_s"] == round(8 * 0.0064, 3)  # sim.toml bscan_period_s
+    assert result["fft_backend"] in ("pyfftw", "scipy")
+    assert result["fft_unplanned"] == 0  # every timed transform ran on a start-up plan
+    assert result["input_mb"] >= 32
     assert set(result["steps_ms"]) == {
         "background", "transpose_resample_dispersion_window", "fft", "log_u8"
     }

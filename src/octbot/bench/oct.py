@@ -1,11 +1,24 @@
 """`octbot bench oct`: raw 512 × 2752 uint16 spectra → 512 × 1376 log B-scans (uint8), the whole
 pipeline (background, fused k-linearization + dispersion + window, FFT, log LUT), sustained over
-`seconds` in `workers` threads, against the same FFT alone in the same threads in the same run.
+`seconds` in `workers` threads, against the fastest FFT available alone in the same threads, and
+through the engine end to end, all in the same run.
 
-Figures: `ascans_per_s` (pipeline), `bscan_ms_median` (one B-scan in one thread),
-`fft_only_ascans_per_s`, `ratio_to_fft` = pipeline / FFT-only throughput, `steps_ms` (each step
-of one B-scan, one thread), `engine_ascans_per_s` (through `OctEngine.submit` with its queue and
-drops) and the engine's drop count at full input rate.
+Inputs leave the cache: `pool_mb` (default 512 MiB, above the 480 MiB L3 that lscpu reports on the
+CI machine) of distinct raw B-scans (rolled copies of simulated ones) for the pipeline and the
+engine, and as many bytes of distinct complex64 spectra for the FFT alone.
+
+Figures:
+- `ascans_per_s`: the processing kernel (`Processor.bscan`), one Processor per thread;
+  `bscan_ms_median`: one B-scan in one thread (while the others run);
+- `fft_only_ascans_per_s`: the FFT alone (`fft_backend`, planned as the pipeline's, in the same
+  layout, block size and threads); `ratio_to_fft` = kernel / FFT-only;
+- `engine_ascans_per_s`: `OctEngine` end to end, in its own threads: a volume of `volume_bscans`
+  raw B-scans acquired unpaced from a memory source → the assembled volume out (queue, workers,
+  publishing, volume assembly); `volume_s` its wall time and `volume_acquisition_s` the time the
+  scanner takes to acquire it (bscans × bscan_period_s: 3.28 s for 512 × 512);
+  `engine_fraction_of_fft` = engine / FFT-only, `engine_fraction_of_kernel` = engine / kernel;
+  `engine_dropped`: B-scans the engine dropped (0 unless it fell behind its queue);
+- `steps_ms`: each step of one B-scan in one thread (input in cache).
 """
 
 from __future__ import annotations
@@ -16,13 +29,15 @@ import time
 from typing import Any
 
 import numpy as np
-import scipy.fft
 
 from octbot.oct import config as oct_config
 from octbot.oct import processing, scan
 from octbot.oct.config import OctConfig
 from octbot.oct.engine import OctEngine
 from octbot.oct.processing import Processor, RollingBackground
+from octbot.oct.scan import RawBscan, ScanPattern
+
+POOL_MB = 512.0  # > the CI machine's L3 (480 MiB, lscpu), so that inputs come from memory
 
 
 def _sample_bscans(cfg: OctConfig, count: int = 4) -> list[np.ndarray]:
@@ -34,6 +49,24 @@ def _sample_bscans(cfg: OctConfig, count: int = 4) -> list[np.ndarray]:
     dig = SimDigitizer(cfg, static_geometry(g), seed=7)
     pattern = scan.raster(cfg, bscans=count)
     return [dig.read(pattern, b, 0.0).data for b in range(count)]
+
+
+def _raw_pool(base: list[np.ndarray], mb: float) -> list[np.ndarray]:
+    """≥ `mb` MiB of distinct raw B-scans: the simulated ones rolled by j A-scans."""
+    count = max(len(base), int(np.ceil(mb * 2**20 / base[0].nbytes)))
+    return [np.roll(base[j % len(base)], j // len(base), axis=0) for j in range(count)]
+
+
+class _PoolSource:
+    """A RawSource that replays the pool (no simulation cost inside the timed engine run)."""
+
+    def __init__(self, pool: list[np.ndarray]) -> None:
+        self.pool = pool
+
+    def read(self, pattern: ScanPattern, index: int, t_s: float, *,
+             volume_id: int | None = None) -> RawBscan:
+        return RawBscan(self.pool[index % len(self.pool)], t_s, pattern.name, index, (0.0, 0.0),
+                        volume_id, pattern.bscans)
 
 
 def _threads(n: int, seconds: float, body) -> tuple[int, float, list[float]]:  # type: ignore[no-untyped-def]
@@ -64,22 +97,14 @@ def _threads(n: int, seconds: float, body) -> tuple[int, float, list[float]]:  #
     return sum(counts), wall, [x for tt in times for x in tt]
 
 
-def _fft_step(buf: np.ndarray, b: int) -> None:
-    """One in-place transform of a (k, A-scan) block along k, as the pipeline does (axis 0),
-    forward and inverse in turn (same cost; repeating the forward FFT in place would grow the
-    values to inf)."""
-    if b % 2:
-        scipy.fft.ifft(buf, axis=0, workers=1, overwrite_x=True)
-    else:
-        scipy.fft.fft(buf, axis=0, workers=1, overwrite_x=True)
-
-
 def _steps_ms(cfg: OctConfig, raw: np.ndarray, repeats: int = 20) -> dict[str, float]:
     proc = Processor(cfg)
+    proc.warm_up()
     bg = proc.background.update(raw)
     proc._background_term(bg)
-    rows = cfg.block_ascans
-    spec = np.ones((cfg.fft_length, rows), dtype=np.complex64)
+    rows = proc.block
+    spec_t = proc.fft.empty((cfg.fft_length, rows))
+    spec = proc.fft.empty((rows, cfg.fft_length))
     out = np.empty((raw.shape[0], cfg.depth_pixels), dtype=np.uint8)
     blocks = range(0, raw.shape[0] - rows + 1, rows)
 
@@ -96,17 +121,17 @@ def _steps_ms(cfg: OctConfig, raw: np.ndarray, repeats: int = 20) -> dict[str, f
         for r0 in blocks:
             if proc.use_numba:
                 processing._prepare_t_numba(raw, r0, rows, proc._idx, proc._parts, dr, di,
-                                            proc._raw_t, spec.view(np.float32))
+                                            proc._raw_t, spec_t.view(np.float32))
 
-    def fft() -> None:  # forward and inverse alternate so the buffer stays finite
-        for b, _ in enumerate(blocks):
-            _fft_step(spec, b)
+    def fft() -> None:
+        for _ in blocks:
+            proc.fft.forward_t(spec_t, spec)
 
     def log_u8() -> None:
         for r0 in blocks:
             if proc.use_numba:
-                processing._log_u8_t_numba(spec.view(np.float32), rows, cfg.depth_pixels,
-                                           proc._lut, out, r0, proc._scratch)
+                processing._log_u8_numba(spec.view(np.float32), cfg.depth_pixels, proc._lut,
+                                         out[r0:r0 + rows], proc._scratch)
 
     return {
         "background": round(timed(lambda: RollingBackground.block_median(raw)), 3),
@@ -116,14 +141,34 @@ def _steps_ms(cfg: OctConfig, raw: np.ndarray, repeats: int = 20) -> dict[str, f
     }
 
 
-def run(seconds: float | None = None, cfg: OctConfig | None = None) -> dict[str, Any]:
+def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int) -> dict[str, float]:
+    """One volume of `bscans` raw B-scans through the engine, unpaced: wall seconds from the
+    request to the assembled volume, and what the engine counted."""
+    pattern = scan.raster(cfg, ascans=pool[0].shape[0], bscans=bscans)
+    eng = OctEngine(cfg, _PoolSource(pool), pace=False).start()
+    try:
+        if not eng.wait_ready(120.0):
+            raise RuntimeError("OCT engine workers did not warm up in 120 s")
+        t0 = time.perf_counter()
+        vol = eng.acquire_volume(pattern).result(timeout=600.0)
+        wall = time.perf_counter() - t0
+        st = eng.stats()
+    finally:
+        eng.stop()
+    return {"volume_s": wall, "complete": float(vol.complete), "dropped": st["dropped"],
+            "processed": st["processed"]}
+
+
+def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
+        pool_mb: float = POOL_MB, volume_bscans: int | None = None) -> dict[str, Any]:
     cfg = cfg or oct_config.default()
     seconds = 4.0 if seconds is None else float(seconds)
     n_threads = max(1, cfg.workers)
-    raws = _sample_bscans(cfg)
-    n_ascans = raws[0].shape[0]
+    base = _sample_bscans(cfg)
+    n_ascans = base[0].shape[0]
+    pool = _raw_pool(base, pool_mb)
 
-    # whole pipeline, one Processor per thread, shared background (as in the engine)
+    # the processing kernel: one Processor per thread, shared background (as in the engine)
     background = RollingBackground(cfg.samples_per_ascan, cfg.background_bscans)
     procs = [Processor(cfg, background) for _ in range(n_threads)]
     for p in procs:
@@ -132,40 +177,41 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None) -> dict[str,
     k = [0] * n_threads
 
     def pipeline(i: int) -> None:
-        procs[i].bscan(raws[(k[i] + i) % len(raws)], outs[i])
+        procs[i].bscan(pool[(k[i] * n_threads + i) % len(pool)], outs[i])
         k[i] += 1
 
     calls, wall, per = _threads(n_threads, seconds / 2, pipeline)
     ascans_per_s = calls * n_ascans / wall
 
-    # the same FFTs alone: same length, dtype, block size, threads
-    bufs = [np.ones((cfg.fft_length, cfg.block_ascans), dtype=np.complex64)
-            for _ in range(n_threads)]
-    blocks = -(-n_ascans // cfg.block_ascans)
+    # the FFT alone: the fastest backend, planned and laid out as in the pipeline ((k, A-scan)
+    # blocks → rows), same block size and threads, over distinct spectra from memory
+    ffts = [procs[i].fft for i in range(n_threads)]
+    rows = procs[0].block
+    spectra = procs[0].spectra(base[0], background=np.full(cfg.samples_per_ascan, 2048.0))
+    block_bytes = cfg.fft_length * rows * 8
+    src: list[np.ndarray] = []
+    for j in range(max(2 * n_threads, int(pool_mb * 2**20 // block_bytes))):
+        b = ffts[0].empty((cfg.fft_length, rows))
+        r0 = (j * rows) % (n_ascans - rows + 1)
+        b[:] = spectra[r0:r0 + rows].T
+        src.append(b)
+    dsts = [ffts[i].empty((rows, cfg.fft_length)) for i in range(n_threads)]
+    blocks = max(1, n_ascans // rows)
+    kf = [0] * n_threads
 
     def fft_only(i: int) -> None:
-        for b in range(blocks):
-            _fft_step(bufs[i], b)
+        for _ in range(blocks):
+            ffts[i].forward_t(src[(kf[i] * n_threads + i) % len(src)], dsts[i])
+            kf[i] += 1
 
     fcalls, fwall, _ = _threads(n_threads, seconds / 4, fft_only)
-    fft_per_s = fcalls * blocks * cfg.block_ascans / fwall
+    fft_per_s = fcalls * blocks * rows / fwall
+    src.clear()  # 512 MiB
 
-    # through the engine at full input rate: submit as fast as possible for a while
-    eng = OctEngine(cfg).start()
-    t0 = time.perf_counter()
-    j = 0
-    while time.perf_counter() - t0 < seconds / 4:
-        from octbot.oct.scan import RawBscan
-
-        if eng.stats()["queued"] >= cfg.queue_bscans:
-            time.sleep(0.0005)
-            continue
-        eng.submit(RawBscan(raws[j % len(raws)], float(j), "raster", 0))
-        j += 1
-    eng.drain(10.0)
-    ewall = time.perf_counter() - t0
-    est = eng.stats()
-    eng.stop()
+    # the engine end to end: one volume, raw B-scans in → the assembled volume out
+    nb = cfg.bscans_per_volume if volume_bscans is None else int(volume_bscans)
+    ev = _engine_volume(cfg, pool, nb)
+    engine_per_s = ev["processed"] * n_ascans / ev["volume_s"]
 
     return {
         "bench": "oct",
@@ -173,14 +219,24 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None) -> dict[str,
         "bscan_ms_median": round(float(np.median(per)) * 1e3, 3),
         "fft_only_ascans_per_s": round(fft_per_s),
         "ratio_to_fft": round(ascans_per_s / fft_per_s, 3),
-        "engine_ascans_per_s": round(est["processed"] * n_ascans / ewall),
-        "engine_dropped": int(est["dropped"]),
-        "steps_ms": _steps_ms(cfg, raws[0]),
+        "engine_ascans_per_s": round(engine_per_s),
+        "engine_fraction_of_fft": round(engine_per_s / fft_per_s, 3),
+        "engine_fraction_of_kernel": round(engine_per_s / ascans_per_s, 3),
+        "engine_dropped": int(ev["dropped"]),
+        "volume_bscans": nb,
+        "volume_s": round(ev["volume_s"], 3),
+        "volume_acquisition_s": round(nb * cfg.bscan_period_s, 3),
+        "volume_complete": bool(ev["complete"]),
+        "fft_backend": ffts[0].name,
+        "fft_planner": ffts[0].planner if ffts[0].name == "pyfftw" else None,
+        "fft_unplanned": sum(f.unplanned for f in ffts),
+        "steps_ms": _steps_ms(cfg, base[0]),
         "threads": n_threads,
         "block_ascans": cfg.block_ascans,
         "fft_length": cfg.fft_length,
         "numba": processing.HAVE_NUMBA,
         "cpus": os.cpu_count(),
+        "input_mb": round(sum(r.nbytes for r in pool) / 2**20),
         "seconds": seconds,
     }
 

@@ -1,8 +1,12 @@
 """The OCT engine: raw B-scans in, processed B-scans, volumes and MIPs out, in worker threads.
 
-- Processing runs in `cfg.workers` threads, each with its own `Processor` (scratch buffers) and one
-  shared rolling background; numba kernels and pocketfft release the GIL, so the threads run in
-  parallel and the asyncio loop (the 4 ms control loop) is never blocked by them.
+- Processing runs in `cfg.workers` threads, each with its own `Processor` (scratch buffers, FFT
+  plans) and one shared rolling background; numba kernels and FFTW release the GIL, so the threads
+  run in parallel and the asyncio loop (the 4 ms control loop) is never blocked by them. One worker
+  per core, each FFT one-threaded (`octbot.oct.fft`: per core that is faster than one two-thread
+  FFT). Each worker plans its FFTs (`Processor.warm_up`) before it takes its first B-scan;
+  `wait_ready()` waits for that (the first start on a machine plans for seconds, later ones read
+  FFTW wisdom).
 - Input is either pushed (`submit(raw)`: never blocks) or pulled from a `RawSource` (a digitizer)
   by the engine's acquisition thread, following the current command: continuous live B-scans
   (`live(pattern)`, the aiming cross by default) or one volume (`acquire_volume(pattern)`, then back
@@ -138,6 +142,8 @@ class OctEngine:
         self._counts = {"submitted": 0, "processed": 0, "dropped": 0, "dropped_volume": 0,
                         "skipped": 0, "volumes": 0, "errors": 0}
         self._busy_s = 0.0
+        self._warm = 0  # workers that have planned their FFTs and compiled their kernels
+        self._ready = threading.Event()
         self.last_error: str | None = None
 
     # --------------------------------------------------------------------------- lifecycle
@@ -145,6 +151,8 @@ class OctEngine:
         if self._threads:
             return self
         self._stop.clear()
+        self._warm = 0
+        self._ready.clear()
         for i in range(max(1, self.cfg.workers)):
             t = threading.Thread(target=self._worker, name=f"oct-worker-{i}", daemon=True)
             t.start()
@@ -165,6 +173,10 @@ class OctEngine:
         for fut in self._futures.values():
             fut.cancel()
         self._futures.clear()
+
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Block (in a thread, not on the event loop) until every worker has planned its FFTs."""
+        return self._ready.wait(timeout_s)
 
     def __enter__(self) -> OctEngine:
         return self.start()
@@ -264,6 +276,14 @@ class OctEngine:
     # ------------------------------------------------------------------------------ workers
     def _worker(self) -> None:
         proc = Processor(self.cfg, self.background)
+        try:
+            proc.warm_up()  # FFT plans: never made while processing
+        except Exception:  # pragma: no cover - unplanned shapes still run, by scipy.fft
+            log.exception("OCT worker warm-up failed")
+        with self._cond:
+            self._warm += 1
+            if self._warm >= max(1, self.cfg.workers):
+                self._ready.set()
         while True:
             with self._cond:
                 while not self._queue and not self._stop.is_set():

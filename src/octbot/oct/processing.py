@@ -19,7 +19,8 @@ Pipeline per block of A-scans (all in float32/complex64, fused where it pays):
 2. one fused gather (numba): cubic interpolation from raw samples onto the linear-k grid
    (`fft_length` points over the same k-span), minus the resampled background, times the window and
    e^{−iφ(κ)} and 1/Σwindow (so that a fringe of amplitude A reads A/2 in the A-scan);
-3. complex FFT (scipy.fft/pocketfft, in place); keep the first `depth_pixels` bins: the positive
+3. complex FFT (`octbot.oct.fft`: pyFFTW planned at start-up, else scipy.fft), written as rows;
+   keep the first `depth_pixels` bins: the positive
    depths, where the dispersion is compensated (the mirror side carries 2φ and is discarded);
 4. |X|² → dB → uint8 in one lookup: the float32's top 18 bits (exponent + 10 mantissa bits) index
    a 256 KiB table, exact to 0.004 dB, no logarithm evaluated per pixel.
@@ -35,10 +36,10 @@ import threading
 from collections import deque
 
 import numpy as np
-import scipy.fft
 from numpy.typing import NDArray
 
 from octbot.oct.config import OctConfig
+from octbot.oct.fft import Fft
 
 try:  # numba is optional: the numpy path is the reference and the fallback
     if os.environ.get("OCTBOT_NO_NUMBA"):
@@ -348,7 +349,8 @@ class Processor:
         self.use_numba = HAVE_NUMBA if use_numba is None else (use_numba and HAVE_NUMBA)
         self.block = max(1, cfg.block_ascans)
         self._lut = db_lut(cfg.display_min_db, cfg.display_max_db)
-        self._spec = np.empty((self.block, self.points), dtype=np.complex64)
+        self.fft = Fft()  # one FFTW thread: the engine runs one Processor per core
+        self._spec = self.fft.empty((self.block, self.points))
         self._scratch = np.empty(max(self.pixels, self.block), dtype=np.float32)
         self._raw_t = np.empty((self.samples, self.block), dtype=np.float32)
         self._spec_t: dict[int, NDArray[np.complex64]] = {}
@@ -432,7 +434,7 @@ class Processor:
         """The complex A-scans (A-scans, depth_pixels), normalized so a fringe of amplitude A counts
         has |X| = A/2 at its depth (before the log)."""
         spec = self.spectra(raw, background=background, update_background=update_background)
-        return scipy.fft.fft(spec, axis=1, workers=1, overwrite_x=True)[:, : self.pixels]
+        return self.fft.forward(spec, axis=1)[:, : self.pixels]
 
     def bscan(
         self,
@@ -462,7 +464,7 @@ class Processor:
             r1 = min(n, r0 + self.block)
             spec = self._spec[: r1 - r0]
             self._prepare(raw, r0, r1, d, spec)
-            spec = scipy.fft.fft(spec, axis=1, workers=1, overwrite_x=True)
+            spec = self.fft.forward(spec, axis=1)
             if self.use_numba:
                 _log_u8_numba(spec.view(np.float32), self.pixels, self._lut, out[r0:r1],
                               self._scratch)
@@ -479,14 +481,22 @@ class Processor:
             rows = min(self.block, n - r0)
             spec_t = self._spec_t.get(rows)
             if spec_t is None:
-                spec_t = self._spec_t[rows] = np.empty((self.points, rows), dtype=np.complex64)
+                spec_t = self._spec_t[rows] = self.fft.empty((self.points, rows))
             _prepare_t_numba(raw, r0, rows, self._idx, self._parts, dr, di, self._raw_t,
                              spec_t.view(np.float32))
-            spec_t = scipy.fft.fft(spec_t, axis=0, workers=1, overwrite_x=True)
-            _log_u8_t_numba(spec_t.view(np.float32), rows, self.pixels, self._lut, out, r0,
-                            self._scratch)
+            spec = self.fft.forward_t(spec_t, self._spec[:rows])  # (rows, points)
+            _log_u8_numba(spec.view(np.float32), self.pixels, self._lut, out[r0:r0 + rows],
+                          self._scratch)
 
     def warm_up(self) -> None:
-        """Compile the numba kernels now (a second or two, once per process and cache)."""
+        """Compile the numba kernels now (a second or two, once per process and cache) and plan
+        the FFTs of full and last partial blocks (FFTW_MEASURE: never during a run)."""
+        tail = self.cfg.ascans_per_bscan % self.block
+        for rows in {self.block, tail} - {0}:
+            if self.use_numba:
+                self.fft.plan_t((self.points, rows))
+            else:
+                self.fft.plan((rows, self.points), axis=1)
         raw = np.full((2, self.samples), 2048, dtype=np.uint16)
         self.bscan(raw, update_background=False, background=np.full(self.samples, 2048.0))
+        self.fft.unplanned = 0  # that 2-A-scan block had no plan, by design
