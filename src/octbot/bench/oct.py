@@ -18,7 +18,10 @@ Figures:
   scanner takes to acquire it (bscans × bscan_period_s: 3.28 s for 512 × 512);
   `engine_fraction_of_fft` = engine / FFT-only, `engine_fraction_of_kernel` = engine / kernel;
   `engine_dropped`: B-scans the engine dropped (0 unless it fell behind its queue);
-- `steps_ms`: each step of one B-scan in one thread (input in cache).
+- `steps_ms`: each step of one B-scan in one thread (input in cache);
+- `other_cpu_pct`: the share of the machine's CPU time that other processes took during the timed
+  phases (/proc/stat less this process; None off Linux): the CI machine is shared, and a figure
+  measured beside another job's 50 % is not this code's.
 """
 
 from __future__ import annotations
@@ -141,7 +144,43 @@ def _steps_ms(cfg: OctConfig, raw: np.ndarray, repeats: int = 20) -> dict[str, f
     }
 
 
-def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int) -> dict[str, float]:
+class _OtherLoad:
+    """CPU time of the whole machine (/proc/stat) less this process's (os.times), between
+    start() and stop() calls, summed."""
+
+    def __init__(self) -> None:
+        self.total = 0.0
+        self.other = 0.0
+        self._t0: tuple[float, float, float] | None = None
+
+    @staticmethod
+    def _now() -> tuple[float, float, float]:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:8]]
+        t = os.times()
+        hz = os.sysconf("SC_CLK_TCK")
+        return sum(v) / hz, (sum(v) - v[3] - v[4]) / hz, t.user + t.system
+
+    def start(self) -> None:
+        try:
+            self._t0 = self._now()
+        except (OSError, ValueError):
+            self._t0 = None
+
+    def stop(self) -> None:
+        if self._t0 is None:
+            return
+        t1 = self._now()
+        self.total += t1[0] - self._t0[0]
+        self.other += max(0.0, (t1[1] - self._t0[1]) - (t1[2] - self._t0[2]))
+        self._t0 = None
+
+    def pct(self) -> float | None:
+        return round(100 * self.other / self.total, 1) if self.total > 0 else None
+
+
+def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int,
+                   load: _OtherLoad | None = None) -> dict[str, float]:
     """One volume of `bscans` raw B-scans through the engine, unpaced: wall seconds from the
     request to the assembled volume, and what the engine counted."""
     pattern = scan.raster(cfg, ascans=pool[0].shape[0], bscans=bscans)
@@ -149,10 +188,18 @@ def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int) -> dict[
     try:
         if not eng.wait_ready(120.0):
             raise RuntimeError("OCT engine workers did not warm up in 120 s")
+        # a short volume first, as the engine has run live B-scans before any real volume (the
+        # first B-scans of a process run ≈30 % slower: first-touch of buffers, cold caches)
+        eng.acquire_volume(scan.raster(cfg, ascans=pool[0].shape[0], bscans=8)).result(60.0)
+        base = eng.stats()
+        if load is not None:
+            load.start()
         t0 = time.perf_counter()
         vol = eng.acquire_volume(pattern).result(timeout=600.0)
         wall = time.perf_counter() - t0
-        st = eng.stats()
+        if load is not None:
+            load.stop()
+        st = {k: v - base[k] for k, v in eng.stats().items()}
     finally:
         eng.stop()
     return {"volume_s": wall, "complete": float(vol.complete), "dropped": st["dropped"],
@@ -180,7 +227,10 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
         procs[i].bscan(pool[(k[i] * n_threads + i) % len(pool)], outs[i])
         k[i] += 1
 
+    load = _OtherLoad()
+    load.start()
     calls, wall, per = _threads(n_threads, seconds / 2, pipeline)
+    load.stop()
     ascans_per_s = calls * n_ascans / wall
 
     # the FFT alone: the fastest backend, planned and laid out as in the pipeline ((k, A-scan)
@@ -204,13 +254,15 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
             ffts[i].forward_t(src[(kf[i] * n_threads + i) % len(src)], dsts[i])
             kf[i] += 1
 
+    load.start()
     fcalls, fwall, _ = _threads(n_threads, seconds / 4, fft_only)
+    load.stop()
     fft_per_s = fcalls * blocks * rows / fwall
     src.clear()  # 512 MiB
 
     # the engine end to end: one volume, raw B-scans in → the assembled volume out
     nb = cfg.bscans_per_volume if volume_bscans is None else int(volume_bscans)
-    ev = _engine_volume(cfg, pool, nb)
+    ev = _engine_volume(cfg, pool, nb, load)
     engine_per_s = ev["processed"] * n_ascans / ev["volume_s"]
 
     return {
@@ -236,6 +288,7 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
         "fft_length": cfg.fft_length,
         "numba": processing.HAVE_NUMBA,
         "cpus": os.cpu_count(),
+        "other_cpu_pct": load.pct(),
         "input_mb": round(sum(r.nbytes for r in pool) / 2**20),
         "seconds": seconds,
     }

@@ -1,20 +1,23 @@
 """The OCT pipeline's FFT: forward complex64 transforms along one axis, in place, with plans made
 once (at start-up) and cached per (shape, axis).
 
-Backend, chosen by measurement (512 × 3072 complex64 per B-scan, 8 distinct B-scans so the input
-comes from memory, on the 2-core CI machine; `python -m octbot.oct.fft` prints the table):
+Backend, chosen by measurement on the 2-core CI machine (`python -m octbot.oct.fft`: 512 × 3072
+complex64 per B-scan, 8 distinct B-scans so the input comes from memory, median of 5 rounds;
+issue 12's figures in brackets):
 
-    numpy.fft                         25.9 ms/B-scan   (complex128 internally)
-    scipy.fft (pocketfft), 1 worker    5.5 ms          (issue 12: 4.6 ms)
-    scipy.fft, 2 workers               4.3–4.8 ms
-    pyFFTW, 1 thread, FFTW_MEASURE     3.7–3.9 ms      (issue 12: 2.7 ms)
-    pyFFTW, 2 threads, FFTW_MEASURE    2.1 ms wall     (issue 12: 1.3 ms), i.e. 4.2 core-ms
+    numpy.fft                          18.1 ms/B-scan  (complex128 inside)
+    scipy.fft (pocketfft), 1 worker     5.0 ms         [4.6]
+    scipy.fft, 2 workers                3.7 ms
+    pyFFTW 1 thread, MEASURE/PATIENT    4.5 / 4.5 ms   [2.7]
+    pyFFTW 2 threads, MEASURE/PATIENT   2.6 / 2.4 ms   [1.3]
 
-pyFFTW (FFTW 3, a 10 MB wheel) is the fastest that installs from PyPI without MKL (mkl_fft is
-faster still, 0.9 ms, but brings ≈1 GB). The engine runs one worker per core, each with a
-one-thread FFTW plan: per core that beats one two-thread plan (3.7 vs 4.2 core-ms) and needs no
-synchronization between the cores. When pyFFTW does not import, scipy.fft takes over (one log
-line says so); results agree to float32 rounding (tests/test_oct_processing.py).
+and in the pipeline's own layout (a (3072, 32) block in cache → rows, one thread, per 512
+A-scans): FFTW_MEASURE 3.24 ms, FFTW_PATIENT 2.08 ms; scipy.fft along axis 0 in place 4.5 ms.
+pyFFTW (FFTW 3, a 10 MB wheel) is the fastest that installs from PyPI without MKL (mkl_fft:
+0.9 ms in the issue, but ≈1 GB). The engine runs one worker per core, each with one-thread plans
+on cache-sized blocks: no synchronization between the cores, and the block stays in L2 from the
+resampler to the log step. When pyFFTW does not import, scipy.fft takes over (one log line says
+so); results agree to float32 rounding (tests/test_oct_engine.py).
 
 Plans are made in `plan()` (called from `Processor.warm_up`), never while processing: a shape
 that was not planned is transformed by scipy.fft for that call (`unplanned` counts them), since
@@ -199,9 +202,10 @@ class Fft:
 
 
 def compare(fft_length: int = 3072, ascans: int = 512, distinct: int = 8,
-            repeats: int = 16) -> list[tuple[str, float]]:
+            repeats: int = 8, rounds: int = 5) -> list[tuple[str, float]]:
     """ms per (ascans × fft_length) complex64 forward FFT for each library and thread count, over
-    `distinct` different inputs (so that they come from memory, not the cache)."""
+    `distinct` different inputs (so that they come from memory, not the cache); the median of
+    `rounds` interleaved rounds (the shared CI machine's speed drifts by ±20 % within a minute)."""
     rng = np.random.default_rng(0)
     shape = (ascans, fft_length)
     bufs = []
@@ -217,18 +221,21 @@ def compare(fft_length: int = 3072, ascans: int = 512, distinct: int = 8,
             fn(bufs[r % distinct])
         return (time.perf_counter() - t) / repeats * 1e3
 
-    rows = [("numpy.fft", timed(lambda b: np.fft.fft(b, axis=1)))]
+    cases = [("numpy.fft", lambda b: np.fft.fft(b, axis=1))]
     for w in (1, 2):
-        rows.append((f"scipy.fft workers={w}",
-                     timed(lambda b, w=w: scipy.fft.fft(b, axis=1, workers=w, overwrite_x=True))))
+        cases.append((f"scipy.fft workers={w}",
+                      lambda b, w=w: scipy.fft.fft(b, axis=1, workers=w, overwrite_x=True)))
     if _pyfftw_or_none() is not None:
         for th in (1, 2):
             for planner in ("FFTW_MEASURE", PLANNER):
                 f = Fft(th, planner=planner)
                 f.plan(shape, 1)
-                rows.append((f"pyfftw threads={th} {planner}",
-                             timed(lambda b, f=f: f.forward(b, 1))))
-    return rows
+                cases.append((f"pyfftw threads={th} {planner}", lambda b, f=f: f.forward(b, 1)))
+    times: dict[str, list[float]] = {name: [] for name, _ in cases}
+    for _ in range(rounds):
+        for name, fn in cases:
+            times[name].append(timed(fn))
+    return [(name, float(np.median(t))) for name, t in times.items()]
 
 
 if __name__ == "__main__":  # pragma: no cover
