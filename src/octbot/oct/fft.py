@@ -154,8 +154,8 @@ class Fft:
             plan = fftw.FFTW(src, dst, axes=(axis,), direction="FFTW_FORWARD",
                              flags=(self.planner,), threads=self.threads)
             if fftw.export_wisdom() != before:  # a new shape: keep what the planner learnt
-                log.info("FFTW %s plan for %s → %s made in %.1f s", self.planner, src.shape,
-                         dst.shape, time.perf_counter() - t0)
+                log.info("FFTW %s plan for %s along axis %d made in %.1f s (saved as wisdom)",
+                         self.planner, src.shape, axis, time.perf_counter() - t0)
                 _save_wisdom(fftw)
         return plan
 
