@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from octbot.oct import config as oct_config
-from octbot.oct import psf
 from octbot.oct.processing import HAVE_NUMBA, Processor
+from octbot.sim import psf
 from octbot.sim import spectra as S
 
 CFG = oct_config.default()

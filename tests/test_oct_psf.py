@@ -10,7 +10,7 @@ import pytest
 
 from octbot.oct import config as oct_config
 from octbot.oct import processing as P
-from octbot.oct import psf
+from octbot.sim import psf
 
 CFG = oct_config.default()
 LINEAR_K = psf.linear_sweep(CFG)

@@ -371,7 +371,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             )
             import dataclasses
 
-            from octbot.oct.psf import pipeline_psf_table
+            from octbot.sim.psf import pipeline_psf_table
 
             # roll-off and axial PSF through the processing with these coefficients, measured on
             # simulated mirrors of the config's physics (issue 12): one JSON line, stderr

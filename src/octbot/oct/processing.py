@@ -75,7 +75,7 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
 
 # The resampler: an 8-tap Kaiser-windowed sinc onto a 4096-point linear-k grid.
 #
-# Why (measured with `oct.psf.mirror_ascan` / `spur_db`, as tests/test_oct_psf.py does):
+# Why (measured with `sim.psf.mirror_ascan` / `spur_db`, as tests/test_oct_psf.py does):
 # interpolating the raw samples (2752, spanning the window's 2·7.4 mm of depth period) onto M
 # linear-k points leaves images of each fringe at raw frequency 1 − f; on the M grid they land at z
 # + (M − 2752)·pixel (and, chirped by the k-nonlinearity, ±≈1.2 mm about it). With M = 3072 that is

@@ -241,7 +241,7 @@ class SpectralModel:
 
     def __init__(self, cfg: OctConfig, seed: int = 0, noise: bool = True) -> None:
         """`noise=False`: no shot, receiver or RIN noise (the 12-bit rounding stays), for
-        measuring what the processing itself does (`oct.psf`)."""
+        measuring what the processing itself does (`sim.psf`)."""
         self.cfg = cfg
         n = cfg.samples_per_ascan
         self.samples = n

@@ -1,4 +1,4 @@
-"""Axial point-spread and sensitivity roll-off measured through the real `Processor` on simulated
+"""Axial point-spread and sensitivity roll-off, measured through the real `Processor` on simulated
 mirrors (`octbot.sim.spectra.SpectralModel.mirror`), and the resampler's spur (ghost) level.
 
 All figures are from noise-free simulations (`SpectralModel(noise=False)`, no sweep jitter; the
@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from octbot.oct.config import OctConfig
 from octbot.oct.processing import Processor, fwhm
+from octbot.sim.spectra import SpectralModel
 
 SKIP_PX = 8  # residual DC at the top of the window (as metrics.SKIP_PX, with margin)
 # The mirror's own PSF region: ±12 px = ±65 µm ≈ ±5.6 FWHM(|X|); the Hann × Gaussian PSF's
@@ -43,8 +44,6 @@ def noise_free(cfg: OctConfig) -> OctConfig:
 def mirror_ascan(cfg: OctConfig, depth_mm: float, proc: Processor | None = None,
                  ascans: int = 16, seed: int = 3) -> NDArray[np.complex128]:
     """The coherent mean complex A-scan (depth_pixels) of a noise-free simulated mirror."""
-    from octbot.sim.spectra import SpectralModel  # sim imports processing: import here
-
     c = noise_free(cfg)
     model = SpectralModel(c, seed=seed, noise=False)
     proc = proc or Processor(c)
@@ -70,8 +69,6 @@ def oversampled_profile(proc: Processor, cfg: OctConfig, depth_mm: float,
     """|X| of a noise-free mirror on a grid `over`× finer than the pixels (zero-padded FFT of the
     processor's own prepared spectra), so that peak and width carry no scalloping (a Hann
     window's peak between two bins reads 1.4 dB low)."""
-    from octbot.sim.spectra import SpectralModel
-
     c = noise_free(cfg)
     model = SpectralModel(c, seed=3, noise=False)
     raw = model.mirror(depth_mm, ascans=8)
@@ -89,8 +86,6 @@ def pipeline_psf_table(cfg: OctConfig, resampler: str = "sinc8") -> dict:
     (the source's coherence roll-off × the balanced receiver's low-pass at the fringe frequency:
     `SpectralModel.depth_factor`) beside the config's source-alone figure; the FWHM of |X| (µm,
     air) at 0.5 / 2 / 4 / 6 mm."""
-    from octbot.sim.spectra import SpectralModel
-
     proc = Processor(noise_free(cfg), resampler=resampler)
     depths = np.array(ROLLOFF_DEPTHS_MM, dtype=float)
     peaks = np.array([20 * math.log10(oversampled_profile(proc, cfg, d).max()) for d in depths])
