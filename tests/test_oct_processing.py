@@ -109,13 +109,14 @@ def test_db_lut_maps_power_to_the_documented_range():
 
 
 @pytest.mark.skipif(not P.HAVE_NUMBA, reason="numba not installed")
-def test_numba_and_numpy_paths_agree(model: SpectralModel):
+@pytest.mark.parametrize("resampler", P.RESAMPLERS)  # the 8-tap kernel and the any-tap one
+def test_numba_and_numpy_paths_agree(model: SpectralModel, resampler: str):
     rng = np.random.default_rng(3)
     depth = rng.uniform(0.2, 7.0, size=(40, 3))
     raw = model.synthesize(depth, rng.uniform(1, 200, size=(40, 3)))
     bg = model.base.astype(float)
-    fast = P.Processor(CFG, use_numba=True).bscan(raw, background=bg)
-    slow = P.Processor(CFG, use_numba=False).bscan(raw, background=bg)
+    fast = P.Processor(CFG, use_numba=True, resampler=resampler).bscan(raw, background=bg)
+    slow = P.Processor(CFG, use_numba=False, resampler=resampler).bscan(raw, background=bg)
     assert np.mean(fast != slow) < 1e-3
     assert np.max(np.abs(fast.astype(int) - slow.astype(int))) <= 1
 

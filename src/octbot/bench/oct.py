@@ -118,13 +118,10 @@ def _steps_ms(cfg: OctConfig, raw: np.ndarray, repeats: int = 20) -> dict[str, f
             fn()
         return (time.perf_counter() - t) / repeats * 1e3
 
-    dr, di = proc._d_parts
-
     def prepare() -> None:
         for r0 in blocks:
             if proc.use_numba:
-                processing._prepare_t_numba(raw, r0, rows, proc._idx, proc._parts, dr, di,
-                                            proc._raw_t, spec_t.view(np.float32))
+                proc.prepare_t(raw, r0, rows, spec_t)
 
     def fft() -> None:
         for _ in blocks:

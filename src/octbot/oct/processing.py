@@ -333,36 +333,71 @@ if HAVE_NUMBA:
                 out[r, p] = lut[bits[p] >> 13]
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
-    def _prepare_t_numba(raw, r0, rows, idx, cf, dr, di, raw_t, spec_t):  # type: ignore[no-untyped-def]
-        # The B-scan path, vectorized across A-scans instead of along k (LLVM does not emit gathers
-        # for the k-direction lookups): transpose the block's rows into raw_t (samples, rows), then
-        # each linear-k point j is `taps` contiguous row-vectors times scalars, accumulated in
-        # the output row (2·rows floats, in L1). spec_t: float32 view (points, 2·rows) of
-        # complex64 (points, rows).
-        n_s = raw.shape[1]
-        taps = cf.shape[0] // 2
-        for s in range(n_s):
+    def _transpose_f32(raw, r0, rows, raw_t):  # type: ignore[no-untyped-def]
+        # raw_t[s, r] = raw[r0 + r, s] as float32. Sample-outer: each raw row's cache line serves
+        # 32 consecutive s (measured 0.8 ms per 512 A-scans; row-outer 2.2, 16-sample tiles 1.1)
+        for s in range(raw.shape[1]):
             dst = raw_t[s]
             for r in range(rows):
                 dst[r] = np.float32(raw[r0 + r, s])
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _prepare_t8_numba(raw, r0, rows, idx, w, cr, ci, bgl, raw_t, spec_t):  # type: ignore[no-untyped-def]
+        # The B-scan path, vectorized across A-scans instead of along k (LLVM does not emit gathers
+        # for the k-direction lookups): transpose the block into raw_t (samples, rows); then each
+        # linear-k point j is the real 8-tap sum of 8 contiguous row-vectors (the resampling is
+        # real: raw and weights are), minus the resampled background, and only then times the
+        # complex c_j = window·e^{−iφ}/Σw: 8 FMAs + 2 multiplies per output instead of the 16
+        # FMAs of complex taps, and the sum stays in registers (taps unrolled, no partial sums
+        # stored). Measured per 512 A-scans, 32-A-scan blocks, same run: 2.6–3.0 ms against the
+        # complex-tap kernel's 4.8–5.4. spec_t: float32 view (points, 2·rows) of complex64.
+        _transpose_f32(raw, r0, rows, raw_t)
         for j in range(idx.shape[0]):
             i = idx[j]
+            a0 = raw_t[i]
+            a1 = raw_t[i + 1]
+            a2 = raw_t[i + 2]
+            a3 = raw_t[i + 3]
+            a4 = raw_t[i + 4]
+            a5 = raw_t[i + 5]
+            a6 = raw_t[i + 6]
+            a7 = raw_t[i + 7]
+            w0, w1, w2, w3 = w[j, 0], w[j, 1], w[j, 2], w[j, 3]
+            w4, w5, w6, w7 = w[j, 4], w[j, 5], w[j, 6], w[j, 7]
+            b = bgl[j]
+            c_r = cr[j]
+            c_i = ci[j]
             o = spec_t[j]
-            a = raw_t[i]
-            cr = cf[0, j]
-            ci = cf[1, j]
-            br = dr[j]
-            bi = di[j]
             for r in range(rows):
-                o[2 * r] = a[r] * cr + br
-                o[2 * r + 1] = a[r] * ci + bi
+                v = (w0 * a0[r] + w1 * a1[r] + w2 * a2[r] + w3 * a3[r]
+                     + w4 * a4[r] + w5 * a5[r] + w6 * a6[r] + w7 * a7[r]) - b
+                o[2 * r] = v * c_r
+                o[2 * r + 1] = v * c_i
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _prepare_t_numba(raw, r0, rows, idx, w, cr, ci, bgl, raw_t, spec_t, acc):  # type: ignore[no-untyped-def]
+        # Any tap count (keys4): as _prepare_t8_numba, the tap sum in `acc` (rows,) float32
+        # (≈15 % slower for 8 taps: each tap loads and stores acc)
+        _transpose_f32(raw, r0, rows, raw_t)
+        taps = w.shape[1]
+        for j in range(idx.shape[0]):
+            i = idx[j]
+            a = raw_t[i]
+            wt = w[j, 0]
+            b = bgl[j]
+            for r in range(rows):
+                acc[r] = wt * a[r] - b
             for t in range(1, taps):
                 a = raw_t[i + t]
-                cr = cf[2 * t, j]
-                ci = cf[2 * t + 1, j]
+                wt = w[j, t]
                 for r in range(rows):
-                    o[2 * r] += a[r] * cr
-                    o[2 * r + 1] += a[r] * ci
+                    acc[r] += wt * a[r]
+            c_r = cr[j]
+            c_i = ci[j]
+            o = spec_t[j]
+            for r in range(rows):
+                o[2 * r] = acc[r] * c_r
+                o[2 * r + 1] = acc[r] * c_i
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
     def _log_u8_t_numba(spec_t, rows, pixels, lut, out, r0, scratch):  # type: ignore[no-untyped-def]
@@ -410,6 +445,7 @@ class Processor:
         self._spec = self.fft.empty((self.block, self.points))
         self._scratch = np.empty(max(self.pixels, self.block), dtype=np.float32)
         self._raw_t = np.empty((self.samples, self.block), dtype=np.float32)
+        self._acc = np.empty(self.block, dtype=np.float32)
         self._spec_t: dict[int, NDArray[np.complex64]] = {}
         self.set_calibration(
             klin_coeffs if klin_coeffs is not None else cfg.klin_coeffs,
@@ -436,6 +472,10 @@ class Processor:
         parts[0::2] = self._coef.real
         parts[1::2] = self._coef.imag
         self._parts = parts
+        # the B-scan path's real taps and complex factor (_prepare_t8_numba)
+        self._w32 = np.ascontiguousarray(weights, dtype=np.float32)  # (points, taps)
+        self._c_re = np.ascontiguousarray(c.real, dtype=np.float32)
+        self._c_im = np.ascontiguousarray(c.imag, dtype=np.float32)
 
     # ------------------------------------------------------------------------------ checks
     def _check_raw(self, raw: NDArray) -> NDArray[np.uint16]:
@@ -455,6 +495,7 @@ class Processor:
         bg_lin = (self._weights * bg[taps]).sum(axis=1)
         d = (-bg_lin * self._c).astype(np.complex64)
         self._d_parts = (np.ascontiguousarray(d.real), np.ascontiguousarray(d.imag))
+        self._bg_lin32 = bg_lin.astype(np.float32)
         return d
 
     def _bg(self, raw: NDArray[np.uint16], background: NDArray | None, update: bool) -> NDArray:
@@ -534,18 +575,27 @@ class Processor:
     def _bscan_numba(self, raw: NDArray[np.uint16], out: NDArray[np.uint8]) -> None:
         """Blocks in the (k, A-scan) layout: gather across A-scans, FFT along axis 0 (pocketfft
         runs several transforms at once in SIMD there), log LUT writing the rows back."""
-        dr, di = self._d_parts
         n = raw.shape[0]
         for r0 in range(0, n, self.block):
             rows = min(self.block, n - r0)
             spec_t = self._spec_t.get(rows)
             if spec_t is None:
                 spec_t = self._spec_t[rows] = self.fft.empty((self.points, rows))
-            _prepare_t_numba(raw, r0, rows, self._idx, self._parts, dr, di, self._raw_t,
-                             spec_t.view(np.float32))
+            self.prepare_t(raw, r0, rows, spec_t)
             spec = self.fft.forward_t(spec_t, self._spec[:rows])  # (rows, points)
             _log_u8_numba(spec.view(np.float32), self.pixels, self._lut, out[r0:r0 + rows],
                           self._scratch)
+
+    def prepare_t(self, raw: NDArray[np.uint16], r0: int, rows: int,
+                  spec_t: NDArray[np.complex64]) -> None:
+        """The fused gather of raw[r0:r0 + rows] into spec_t (fft_length, rows), the FFT's input
+        in the (k, A-scan) layout (numba only; after `_background_term`)."""
+        args = (raw, r0, rows, self._idx, self._w32, self._c_re, self._c_im, self._bg_lin32,
+                self._raw_t, spec_t.view(np.float32))
+        if self._w32.shape[1] == 8:
+            _prepare_t8_numba(*args)
+        else:
+            _prepare_t_numba(*args, self._acc)
 
     def warm_up(self) -> None:
         """Compile the numba kernels now (a second or two, once per process and cache) and plan
