@@ -19,6 +19,10 @@ def test_bench_reports_its_figures():
     assert abs(result["engine_fraction_of_fft"] - fraction) < 2e-3
     assert result["volume_bscans"] == 8 and result["volume_complete"]
     assert result["volume_acquisition_s"] == round(8 * 0.0064, 3)  # sim.toml bscan_period_s
+    # the control loop ran beside the second volume and alone as its baseline (≥ 1 cycle each:
+    # an 8-B-scan volume lasts ≈ 0.1 s, 25 periods of 4 ms)
+    assert result["loop_cycles"] >= 1 and result["loop_baseline_cycles"] >= 1
+    assert result["engine_with_loop_ascans_per_s"] > 0
     assert result["fft_backend"] in ("pyfftw", "scipy")
     assert result["fft_unplanned"] == 0  # every timed transform ran on a start-up plan
     assert result["input_mb"] >= 32

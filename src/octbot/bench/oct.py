@@ -19,6 +19,11 @@ Figures:
   `engine_fraction_of_fft` = engine / FFT-only, `engine_fraction_of_kernel` = engine / kernel;
   `engine_dropped`: B-scans the engine dropped (0 unless it fell behind its queue);
 - `steps_ms`: each step of one B-scan in one thread (input in cache);
+- `engine_with_loop_ascans_per_s`: the same volume again with the control loop's pacing
+  (`control.loop.bare_loop`, SCHED_FIFO where permitted, GIL switch interval 0.5 ms as `serve`
+  sets it) running beside the engine in this process — the engine in threads, the worst case
+  for the loop (the daemon's default runs it in a process of its own); `loop_missed` /
+  `loop_jitter_p99_ms` beside `loop_baseline_*`: the same pacing alone for as long, just before;
 - `other_cpu_pct`: the share of the machine's CPU time that other processes took during the timed
   phases (/proc/stat less this process; None off Linux): the CI machine is shared, and a figure
   measured beside another job's 50 % is not this code's.
@@ -27,6 +32,7 @@ Figures:
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from typing import Any
@@ -41,6 +47,7 @@ from octbot.oct.processing import Processor, RollingBackground
 from octbot.oct.scan import RawBscan, ScanPattern
 
 POOL_MB = 512.0  # > the CI machine's L3 (480 MiB, lscpu), so that inputs come from memory
+LOOP_PERIOD_S = 0.004  # SPEC §4: the control loop's period (`control.period_s`)
 
 
 def _sample_bscans(cfg: OctConfig, count: int = 4) -> list[np.ndarray]:
@@ -176,10 +183,33 @@ class _OtherLoad:
         return round(100 * self.other / self.total, 1) if self.total > 0 else None
 
 
+def _paced_loop(seconds: float, period_s: float, realtime: bool) -> dict[str, float]:
+    """The control loop's pacing (`control.loop.bare_loop`: its own thread, absolute deadlines,
+    the event loop stepping aside) for `seconds`, in this thread: cycles, missed, jitter."""
+    import asyncio
+
+    from octbot.clock import PreciseClock
+    from octbot.control.loop import bare_loop
+
+    clock = PreciseClock()
+    try:
+        stats, status, _ = asyncio.run(bare_loop(clock, period_s, seconds, realtime))
+    finally:
+        clock.close()
+    jitter_ms = stats.jitter_s.values() * 1e3
+    return {"cycles": stats.cycles, "missed": stats.missed, "realtime": status,
+            "jitter_p99_ms": round(float(np.percentile(jitter_ms, 99)), 4) if jitter_ms.size
+            else 0.0}
+
+
 def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int,
-                   load: _OtherLoad | None = None) -> dict[str, float]:
+                   load: _OtherLoad | None = None, *,
+                   loop_s: float = 0.0, loop_period_s: float = LOOP_PERIOD_S,
+                   realtime: bool = False) -> dict[str, Any]:
     """One volume of `bscans` raw B-scans through the engine, unpaced: wall seconds from the
-    request to the assembled volume, and what the engine counted."""
+    request to the assembled volume, and what the engine counted. With `loop_s` > 0, the
+    control loop's pacing runs beside it for that long (started with the volume), and its
+    figures come back as "loop"."""
     pattern = scan.raster(cfg, ascans=pool[0].shape[0], bscans=bscans)
     eng = OctEngine(cfg, _PoolSource(pool), pace=False).start()
     try:
@@ -191,20 +221,31 @@ def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int,
         base = eng.stats()
         if load is not None:
             load.start()
+        loop: dict[str, Any] = {}
+        beside = None
+        if loop_s > 0:
+            beside = threading.Thread(
+                target=lambda: loop.update(_paced_loop(loop_s, loop_period_s, realtime)))
         t0 = time.perf_counter()
-        vol = eng.acquire_volume(pattern).result(timeout=600.0)
+        fut = eng.acquire_volume(pattern)
+        if beside is not None:
+            beside.start()
+        vol = fut.result(timeout=600.0)
         wall = time.perf_counter() - t0
+        if beside is not None:
+            beside.join()
         if load is not None:
             load.stop()
         st = {k: v - base[k] for k, v in eng.stats().items()}
     finally:
         eng.stop()
     return {"volume_s": wall, "complete": float(vol.complete), "dropped": st["dropped"],
-            "processed": st["processed"]}
+            "processed": st["processed"], "loop": loop}
 
 
 def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
-        pool_mb: float = POOL_MB, volume_bscans: int | None = None) -> dict[str, Any]:
+        pool_mb: float = POOL_MB, volume_bscans: int | None = None,
+        loop_period_s: float = LOOP_PERIOD_S, realtime: bool = True) -> dict[str, Any]:
     cfg = cfg or oct_config.default()
     seconds = 4.0 if seconds is None else float(seconds)
     n_threads = max(1, cfg.workers)
@@ -262,6 +303,18 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
     ev = _engine_volume(cfg, pool, nb, load)
     engine_per_s = ev["processed"] * n_ascans / ev["volume_s"]
 
+    # the control loop beside the engine: its pacing alone (the baseline, as long as the volume
+    # took), then again beside a second volume; the GIL switch interval as `serve` sets it
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    try:
+        bare = _paced_loop(ev["volume_s"], loop_period_s, realtime)
+        evl = _engine_volume(cfg, pool, nb, load, loop_s=ev["volume_s"],
+                             loop_period_s=loop_period_s, realtime=realtime)
+    finally:
+        sys.setswitchinterval(old_switch)
+    engine_loop_per_s = evl["processed"] * n_ascans / evl["volume_s"]
+
     return {
         "bench": "oct",
         "ascans_per_s": round(ascans_per_s),
@@ -272,6 +325,15 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
         "engine_fraction_of_fft": round(engine_per_s / fft_per_s, 3),
         "engine_fraction_of_kernel": round(engine_per_s / ascans_per_s, 3),
         "engine_dropped": int(ev["dropped"]),
+        "engine_with_loop_ascans_per_s": round(engine_loop_per_s),
+        "engine_with_loop_dropped": int(evl["dropped"]),
+        "loop_cycles": int(evl["loop"].get("cycles", 0)),
+        "loop_missed": int(evl["loop"].get("missed", 0)),
+        "loop_jitter_p99_ms": evl["loop"].get("jitter_p99_ms"),
+        "loop_baseline_cycles": int(bare["cycles"]),
+        "loop_baseline_missed": int(bare["missed"]),
+        "loop_baseline_jitter_p99_ms": bare["jitter_p99_ms"],
+        "loop_realtime": evl["loop"].get("realtime"),
         "volume_bscans": nb,
         "volume_s": round(ev["volume_s"], 3),
         "volume_acquisition_s": round(nb * cfg.bscan_period_s, 3),
