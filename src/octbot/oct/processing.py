@@ -99,6 +99,19 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
 # sampling's limit, not the resampler's. Cost per 512-A-scan B-scan (Processor.bscan, one
 # thread, 2-core CI machine, same run, median of 40): before (keys4 unrolled, M=3072) 7.9–8.1 ms;
 # sinc8/4096 12.7–13.3 ms (gather 5.2–6.0 ms); sinc8/3072 11.0; keys4/2752 11.8–12.0 ms.
+# The gather with real taps (_prepare_t8_numba): 2.4–2.7 ms (bench oct steps_ms, quiet machine).
+# Shorter FFTs do not pay (issue 12 item 6, measured: sinc8 spur worst linear k / configured k,
+# mirror at the tests' depths; FFT ms per 512 A-scans, pyFFTW PATIENT, one thread, (M, 32) →
+# (32, M), the five interleaved in one run beside others' 54 % CPU):
+#   M=2752 −70 / −14 dB   29–39 ms (43 is prime: FFTW's generic codelet)
+#   M=2816  −1 / −14      8.8–9.6
+#   M=2880  −1 / −15      5.9–6.6
+#   M=3072  −3 / −16      6.5–7.3
+#   M=4096 −67 / −71      8.6–10.3
+# Below 4096 the image of a fringe at f lands inside the window (z + (M − 2752) px), so the kernel
+# must itself separate f from 1 − f for f up to 0.42 (6.2 mm): a stopband from 0.58 at −60 dB
+# with a flat passband to 0.47 needs 23–33 Kaiser taps (transition 0.16–0.11 cycles/sample,
+# Kaiser's estimate (A − 8)/(2.285·2π·Δf)): 3–4× this gather's taps, to save ≤ 1/3 of the FFT.
 TAPS = 8
 KAISER_CUTOFF = 0.7  # cycles per raw sample: −0.1 dB at 0.5, stopband above ≈0.9
 KAISER_BETA = 6.0
@@ -333,13 +346,15 @@ if HAVE_NUMBA:
                 out[r, p] = lut[bits[p] >> 13]
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
-    def _transpose_f32(raw, r0, rows, raw_t):  # type: ignore[no-untyped-def]
-        # raw_t[s, r] = raw[r0 + r, s] as float32. Sample-outer: each raw row's cache line serves
-        # 32 consecutive s (measured 0.8 ms per 512 A-scans; row-outer 2.2, 16-sample tiles 1.1)
+    def _transpose_u16(raw, r0, rows, raw_t):  # type: ignore[no-untyped-def]
+        # raw_t[s, r] = raw[r0 + r, s], still uint16: half the bytes of a float32 copy, converted
+        # where the gather loads them (one call with it: no GIL between). Sample-outer: each raw
+        # row's cache line serves 32 consecutive s (float32 copy measured 0.8 ms per 512 A-scans;
+        # row-outer 2.2, 16-sample tiles 1.1; the uint16 one ≈ half)
         for s in range(raw.shape[1]):
             dst = raw_t[s]
             for r in range(rows):
-                dst[r] = np.float32(raw[r0 + r, s])
+                dst[r] = raw[r0 + r, s]
 
     @numba.njit(nogil=True, fastmath=True, cache=True)
     def _prepare_t8_numba(raw, r0, rows, idx, w, cr, ci, bgl, raw_t, spec_t):  # type: ignore[no-untyped-def]
@@ -350,8 +365,10 @@ if HAVE_NUMBA:
         # complex c_j = window·e^{−iφ}/Σw: 8 FMAs + 2 multiplies per output instead of the 16
         # FMAs of complex taps, and the sum stays in registers (taps unrolled, no partial sums
         # stored). Measured per 512 A-scans, 32-A-scan blocks, same run: 2.6–3.0 ms against the
-        # complex-tap kernel's 4.8–5.4. spec_t: float32 view (points, 2·rows) of complex64.
-        _transpose_f32(raw, r0, rows, raw_t)
+        # complex-tap kernel's 4.8–5.4; with the uint16 transpose 2.6–2.9 vs 3.0–3.2 (thread CPU
+        # time, others at ≈60 %). raw_t: uint16 (samples, rows); spec_t: float32 view (points,
+        # 2·rows) of complex64.
+        _transpose_u16(raw, r0, rows, raw_t)
         for j in range(idx.shape[0]):
             i = idx[j]
             a0 = raw_t[i]
@@ -369,8 +386,10 @@ if HAVE_NUMBA:
             c_i = ci[j]
             o = spec_t[j]
             for r in range(rows):
-                v = (w0 * a0[r] + w1 * a1[r] + w2 * a2[r] + w3 * a3[r]
-                     + w4 * a4[r] + w5 * a5[r] + w6 * a6[r] + w7 * a7[r]) - b
+                v = (w0 * np.float32(a0[r]) + w1 * np.float32(a1[r]) + w2 * np.float32(a2[r])
+                     + w3 * np.float32(a3[r]) + w4 * np.float32(a4[r])
+                     + w5 * np.float32(a5[r]) + w6 * np.float32(a6[r])
+                     + w7 * np.float32(a7[r])) - b
                 o[2 * r] = v * c_r
                 o[2 * r + 1] = v * c_i
 
@@ -378,7 +397,7 @@ if HAVE_NUMBA:
     def _prepare_t_numba(raw, r0, rows, idx, w, cr, ci, bgl, raw_t, spec_t, acc):  # type: ignore[no-untyped-def]
         # Any tap count (keys4): as _prepare_t8_numba, the tap sum in `acc` (rows,) float32
         # (≈15 % slower for 8 taps: each tap loads and stores acc)
-        _transpose_f32(raw, r0, rows, raw_t)
+        _transpose_u16(raw, r0, rows, raw_t)
         taps = w.shape[1]
         for j in range(idx.shape[0]):
             i = idx[j]
@@ -386,12 +405,12 @@ if HAVE_NUMBA:
             wt = w[j, 0]
             b = bgl[j]
             for r in range(rows):
-                acc[r] = wt * a[r] - b
+                acc[r] = wt * np.float32(a[r]) - b
             for t in range(1, taps):
                 a = raw_t[i + t]
                 wt = w[j, t]
                 for r in range(rows):
-                    acc[r] += wt * a[r]
+                    acc[r] += wt * np.float32(a[r])
             c_r = cr[j]
             c_i = ci[j]
             o = spec_t[j]
@@ -444,7 +463,7 @@ class Processor:
         self.fft = Fft()  # one FFTW thread: the engine runs one Processor per core
         self._spec = self.fft.empty((self.block, self.points))
         self._scratch = np.empty(max(self.pixels, self.block), dtype=np.float32)
-        self._raw_t = np.empty((self.samples, self.block), dtype=np.float32)
+        self._raw_t = np.empty((self.samples, self.block), dtype=np.uint16)
         self._acc = np.empty(self.block, dtype=np.float32)
         self._spec_t: dict[int, NDArray[np.complex64]] = {}
         self.set_calibration(
