@@ -112,6 +112,11 @@ def linear_kappa(points: int) -> NDArray[np.float64]:
 # must itself separate f from 1 − f for f up to 0.42 (6.2 mm): a stopband from 0.58 at −60 dB
 # with a flat passband to 0.47 needs 23–33 Kaiser taps (transition 0.16–0.11 cycles/sample,
 # Kaiser's estimate (A − 8)/(2.285·2π·Δf)): 3–4× this gather's taps, to save ≤ 1/3 of the FFT.
+# Fewer taps at M=4096 (measured as above; roll-off: worst |pipeline − model| over 0.5–7 mm):
+#   8 taps fc 0.7 β 6: −67 / −71 dB, 0.06 dB   ← kept
+#   6 taps fc 0.7 β 6: −49 / −60,    0.39      6 taps fc 0.65 β 5: −53 / −65, 0.68
+#   6 taps fc 0.7 β 4: −41 / −53,    0.11      6 taps fc 0.75 β 5: −42 / −53, 0.07
+# none of the 6-tap kernels keeps the ghosts below −60 dB for linear k.
 TAPS = 8
 KAISER_CUTOFF = 0.7  # cycles per raw sample: −0.1 dB at 0.5, stopband above ≈0.9
 KAISER_BETA = 6.0
