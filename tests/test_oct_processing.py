@@ -121,6 +121,25 @@ def test_numba_and_numpy_paths_agree(model: SpectralModel, resampler: str):
     assert np.max(np.abs(fast.astype(int) - slow.astype(int))) <= 1
 
 
+@pytest.mark.skipif(not P.HAVE_NUMBA, reason="numba not installed")
+@pytest.mark.parametrize("resampler", P.RESAMPLERS)
+def test_bscan_gather_is_the_spectra_that_the_psf_tests_measure(model: SpectralModel,
+                                                                 resampler: str):
+    """The B-scan path's gather (transposed layout, real taps, then window·dispersion) gives the
+    spectra that `spectra()` (the path of tests/test_oct_psf.py's ghost and roll-off figures)
+    gives, to float32 rounding: those figures hold for the images the engine makes."""
+    rng = np.random.default_rng(5)
+    raw = model.synthesize(rng.uniform(0.2, 7.0, size=(32, 3)), rng.uniform(1, 200, size=(32, 3)))
+    bg = model.base.astype(float)
+    proc = P.Processor(CFG, resampler=resampler)
+    ref = proc.spectra(raw, background=bg)  # also sets the background term
+    got = proc.fft.empty((CFG.fft_length, 32))
+    proc.prepare_t(raw, 0, 32, got)
+    scale = np.abs(ref).max()
+    # measured 1.4e-6 of the peak (summation order, float32); one tap's weight dropped: 0.05
+    np.testing.assert_allclose(got.T, ref, rtol=0, atol=1e-5 * scale)
+
+
 def test_block_size_does_not_change_the_result(model: SpectralModel):
     raw = model.mirror(3.0, ascans=70)
     bg = model.base.astype(float)

@@ -18,7 +18,8 @@ LINEAR_K = psf.linear_sweep(CFG)
 
 @pytest.mark.parametrize("depth_mm", np.round(np.linspace(0.3, 7.1, 10), 2))
 def test_no_ghost_above_minus_60_db_linear_k(depth_mm: float):
-    # measured (issue 12): worst −71 dB with sinc8/4096; keys4/3072 gave −11 dB at 5.59 mm
+    # measured (issue 12): worst −67 dB (at 4.08 mm) with sinc8/4096; keys4/3072 gave −11 dB
+    # at 5.59 mm
     level, where = psf.spur_db(psf.mirror_ascan(LINEAR_K, depth_mm))
     assert level < -60.0, (depth_mm, where)
 
