@@ -23,6 +23,9 @@ def test_bench_reports_its_figures():
     # an 8-B-scan volume lasts ≈ 0.1 s, 25 periods of 4 ms)
     assert result["loop_cycles"] >= 1 and result["loop_baseline_cycles"] >= 1
     assert result["engine_with_loop_ascans_per_s"] > 0
+    # ... and beside the engine in a child process (the daemon's layout), which completed it
+    assert result["loop_beside_process_cycles"] >= 1
+    assert result["engine_process_with_loop_ascans_per_s"] > 0
     assert result["fft_backend"] in ("pyfftw", "scipy")
     assert result["fft_unplanned"] == 0  # every timed transform ran on a start-up plan
     assert result["input_mb"] >= 32

@@ -24,6 +24,8 @@ Figures:
   sets it) running beside the engine in this process — the engine in threads, the worst case
   for the loop (the daemon's default runs it in a process of its own); `loop_missed` /
   `loop_jitter_p99_ms` beside `loop_baseline_*`: the same pacing alone for as long, just before;
+  `engine_process_with_loop_ascans_per_s`, `loop_beside_process_*`: the same with the engine in a
+  child process of its own (the daemon's default layout), the loop in this one;
 - `other_cpu_pct`: the share of the machine's CPU time that other processes took during the timed
   phases (/proc/stat less this process; None off Linux): the CI machine is shared, and a figure
   measured beside another job's 50 % is not this code's.
@@ -205,7 +207,7 @@ def _paced_loop(seconds: float, period_s: float, realtime: bool) -> dict[str, fl
 def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int,
                    load: _OtherLoad | None = None, *,
                    loop_s: float = 0.0, loop_period_s: float = LOOP_PERIOD_S,
-                   realtime: bool = False) -> dict[str, Any]:
+                   realtime: bool = False, started: Any = None) -> dict[str, Any]:
     """One volume of `bscans` raw B-scans through the engine, unpaced: wall seconds from the
     request to the assembled volume, and what the engine counted. With `loop_s` > 0, the
     control loop's pacing runs beside it for that long (started with the volume), and its
@@ -230,6 +232,8 @@ def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int,
         fut = eng.acquire_volume(pattern)
         if beside is not None:
             beside.start()
+        if started is not None:
+            started()
         vol = fut.result(timeout=600.0)
         wall = time.perf_counter() - t0
         if beside is not None:
@@ -241,6 +245,37 @@ def _engine_volume(cfg: OctConfig, pool: list[np.ndarray], bscans: int,
         eng.stop()
     return {"volume_s": wall, "complete": float(vol.complete), "dropped": st["dropped"],
             "processed": st["processed"], "loop": loop}
+
+
+def _engine_child(cfg: OctConfig, pool: list[np.ndarray], bscans: int, started: Any,
+                  results: Any) -> None:
+    results.put(_engine_volume(cfg, pool, bscans, started=started.set))
+
+
+def _engine_in_process(cfg: OctConfig, pool: list[np.ndarray], bscans: int, loop_s: float,
+                       loop_period_s: float, realtime: bool) -> dict[str, Any]:
+    """The daemon's default layout (`daemon.oct_process`): the engine in a child process (forked:
+    it inherits the pool), the control loop's pacing here, started when the child's volume is
+    requested; the engine's figures with the loop's as "loop"."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    started = ctx.Event()
+    results = ctx.Queue()
+    child = ctx.Process(target=_engine_child, args=(cfg, pool, bscans, started, results),
+                        daemon=True)
+    child.start()
+    try:
+        if not started.wait(180.0):
+            raise RuntimeError("the engine's child process did not start its volume in 180 s")
+        loop = _paced_loop(loop_s, loop_period_s, realtime)
+        ev = results.get(timeout=600.0)
+    finally:
+        child.join(10.0)
+        if child.is_alive():
+            child.terminate()
+    ev["loop"] = loop
+    return ev
 
 
 def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
@@ -311,9 +346,11 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
         bare = _paced_loop(ev["volume_s"], loop_period_s, realtime)
         evl = _engine_volume(cfg, pool, nb, load, loop_s=ev["volume_s"],
                              loop_period_s=loop_period_s, realtime=realtime)
+        evp = _engine_in_process(cfg, pool, nb, ev["volume_s"], loop_period_s, realtime)
     finally:
         sys.setswitchinterval(old_switch)
     engine_loop_per_s = evl["processed"] * n_ascans / evl["volume_s"]
+    engine_proc_per_s = evp["processed"] * n_ascans / evp["volume_s"]
 
     return {
         "bench": "oct",
@@ -334,6 +371,11 @@ def run(seconds: float | None = None, cfg: OctConfig | None = None, *,
         "loop_baseline_missed": int(bare["missed"]),
         "loop_baseline_jitter_p99_ms": bare["jitter_p99_ms"],
         "loop_realtime": evl["loop"].get("realtime"),
+        "engine_process_with_loop_ascans_per_s": round(engine_proc_per_s),
+        "engine_process_with_loop_dropped": int(evp["dropped"]),
+        "loop_beside_process_cycles": int(evp["loop"]["cycles"]),
+        "loop_beside_process_missed": int(evp["loop"]["missed"]),
+        "loop_beside_process_jitter_p99_ms": evp["loop"]["jitter_p99_ms"],
         "volume_bscans": nb,
         "volume_s": round(ev["volume_s"], 3),
         "volume_acquisition_s": round(nb * cfg.bscan_period_s, 3),
