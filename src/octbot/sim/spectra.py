@@ -137,6 +137,71 @@ if HAVE_NUMBA:
                 out[a, s] = np.uint16(v)
 
 
+if HAVE_NUMBA:
+    # Taylor coefficients of sin(y)/y in y² (|y| ≤ π: truncation after y^15 leaves < 1e-6)
+    _S1 = np.float32(-1.0 / 6.0)
+    _S2 = np.float32(1.0 / 120.0)
+    _S3 = np.float32(-1.0 / 5040.0)
+    _S4 = np.float32(1.0 / 362880.0)
+    _S5 = np.float32(-1.0 / 39916800.0)
+    _S6 = np.float32(1.0 / 6227020800.0)
+    _S7 = np.float32(-1.0 / 1307674368000.0)
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _volume_numba(two_dk, phi, d_two_dk, shift, zc, theta0, grid, l0, wts, dwts, dz,
+                      acc_out):  # type: ignore[no-untyped-def]
+        # acc_out[a, s] += Re[exp(i·θ_a[s])·G_a(x_a[s])]: G_a(x) = Σ_m c_m·e^{i·m·x} of the
+        # layer's profile, interpolated from its (deapodized) FFT grid with the W-tap kernel
+        # weights of the nominal x[s], corrected to first order for this A-scan's sweep shift
+        # (Δx = δ_a·d(2k)/dn·dz: < 0.01 rad at 0.2 samples, so the second order is < 1e-4);
+        # θ_a[s] = 2·k_a[s]·z_c + φ[s] carries the layer's continuous depth exactly, as
+        # _fringes_numba does for a reflector. grid rows hold M + W values (the first W
+        # repeated), so the taps never wrap.
+        n_a = grid.shape[0]
+        n_s = two_dk.shape[0]
+        n_w = wts.shape[1]
+        for a in range(n_a):
+            z = zc[a]
+            if z != z:  # nan: no layer on this A-scan
+                continue
+            sh = shift[a]
+            t0 = theta0[a]
+            g = grid[a]
+            acc = acc_out[a]
+            for s in range(n_s):
+                dx = sh * d_two_dk[s] * dz
+                base = l0[s]
+                gr = np.float32(0.0)
+                gi = np.float32(0.0)
+                for w in range(n_w):
+                    c = wts[s, w] + dx * dwts[s, w]
+                    v = g[base + w]
+                    gr += c * v.real
+                    gi += c * v.imag
+                x = t0 + (two_dk[s] + sh * d_two_dk[s]) * z + phi[s]
+                q = x * _INV_2PI
+                r = q - np.floor(q + _HALF)
+                y = r * _2PI
+                y2 = y * y
+                p = _C7
+                p = p * y2 + _C6
+                p = p * y2 + _C5
+                p = p * y2 + _C4
+                p = p * y2 + _C3
+                p = p * y2 + _C2
+                p = p * y2 + _C1
+                p = p * y2 + _ONE
+                t = _S7
+                t = t * y2 + _S6
+                t = t * y2 + _S5
+                t = t * y2 + _S4
+                t = t * y2 + _S3
+                t = t * y2 + _S2
+                t = t * y2 + _S1
+                t = (t * y2 + _ONE) * y
+                acc[s] += p * gr - t * gi
+
+
 def _noise_numpy(key: int, n_a: int, n_s: int) -> NDArray[np.float32]:
     """The numba kernel's counter-based noise, in numpy (fallback path and tests)."""
     with np.errstate(over="ignore"):
@@ -235,6 +300,76 @@ def detector_budget(cfg: OctConfig) -> DetectorBudget:
     )
 
 
+@dataclass(frozen=True)
+class VolumeLayer:
+    """A scattering volume along each A-scan, as a complex depth profile on a uniform grid of
+    optical depth: sample j of A-scan a lies at depth_mm[a] + j·dz_mm (air-equivalent, from the
+    zero delay) with complex amplitude profile[a, j] (√reflectance from the eye model; counts
+    once `SpectralModel.volume_counts` has scaled it). depth_mm is nan where the beam meets no
+    such layer. The profile's phase is that of the scatterer's fringe at the centre wavenumber
+    re the layer's front, so its modulus and phase are the eye's, not the sweep's."""
+
+    depth_mm: NDArray[np.float64]  # (A-scans,)
+    profile: NDArray[np.complex64]  # (A-scans, J)
+    dz_mm: float
+
+
+# Volume synthesis (a non-uniform FFT of type 2, after Dutt & Rokhlin, SIAM J. Sci. Comput. 14,
+# 1368 (1993), with the "exponential of semicircle" kernel of Barnett, Magland & af Klinteberg,
+# SIAM J. Sci. Comput. 41, C479 (2019)): NUFFT_TAPS = 6 taps on a grid oversampled ≥ 2× give a
+# relative error ≈ 1e-5 (measured in tests/test_oct_speckle.py), far below the noise.
+NUFFT_TAPS = 6
+NUFFT_BETA = 2.30 * NUFFT_TAPS  # the kernel's width parameter for 2× oversampling (Barnett 2019)
+
+
+def _es_kernel(t: NDArray) -> tuple[NDArray, NDArray]:
+    """The kernel φ(t) = exp(β(√(1 − (2t/W)²) − 1)) on |t| < W/2 (grid units) and dφ/dt."""
+    half = NUFFT_TAPS / 2
+    u = np.clip(1 - (np.asarray(t, dtype=float) / half) ** 2, 0.0, None)
+    root = np.sqrt(u)
+    val = np.where(u > 0, np.exp(NUFFT_BETA * (root - 1)), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        der = np.where(u > 1e-12, -val * NUFFT_BETA * t / (half**2 * root), 0.0)
+    return val, der
+
+
+@dataclass(frozen=True)
+class _VolumeTables:
+    """For one layer length J and grid spacing dz: the FFT length M (≥ 2J), the deapodization
+    1/Φ(2πm/M) of each mode m = j − J/2, and each raw sample's first tap and W weights (and their
+    x-derivatives) at its nominal x_s = 2·(k_s − k_c)·dz."""
+
+    fft_length: int
+    inv_kernel_ft: NDArray[np.complex64]  # (J,)
+    first_tap: NDArray[np.int64]  # (N,)
+    weights: NDArray[np.float32]  # (N, W)
+    dweights: NDArray[np.float32]  # (N, W) per radian of x
+
+
+def _volume_tables(two_dk: NDArray, length: int, dz_mm: float) -> _VolumeTables:
+    m_len = 1 << max(int(math.ceil(math.log2(2 * length))), 4)
+    h = 2 * math.pi / m_len
+    # Φ(ω) = ∫ φ(t)·cos(ωt) dt over the kernel's support (Gauss–Legendre, 64 nodes: exact to
+    # float64 rounding for this smooth kernel)
+    nodes, wq = np.polynomial.legendre.leggauss(64)
+    t = nodes * NUFFT_TAPS / 2
+    phi_t, _ = _es_kernel(t)
+    modes = np.arange(length) - length // 2
+    ft = (wq * phi_t * NUFFT_TAPS / 2) @ np.cos(np.outer(t, modes * h))
+    x = two_dk.astype(float) * dz_mm  # 2·(k − k_c)·dz, radians per grid step of depth
+    if np.max(np.abs(x)) >= math.pi:
+        raise ValueError(f"volume grid dz {dz_mm} mm is coarser than the depth pixel")
+    s = x / h
+    first = np.floor(s).astype(np.int64) - NUFFT_TAPS // 2 + 1
+    taps = first[:, None] + np.arange(NUFFT_TAPS)
+    val, der = _es_kernel(s[:, None] - taps)
+    return _VolumeTables(
+        fft_length=m_len, inv_kernel_ft=(1.0 / ft).astype(np.complex64),
+        first_tap=np.mod(first, m_len), weights=val.astype(np.float32),
+        dweights=(der / h).astype(np.float32),
+    )
+
+
 class SpectralModel:
     """The simulated engine's fixed per-sample tables (true k of each sample, source spectrum,
     dispersion mismatch, background, noise) and the synthesis of raw A-scans from reflectors."""
@@ -280,6 +415,7 @@ class SpectralModel:
         self._noise_key = int(seq.generate_state(1, np.uint64)[0])
         self.acquisitions = 0
         self.top = np.float32(cfg.adc_max)
+        self._volume_cache: dict[tuple[int, float], _VolumeTables] = {}
 
     def sweep_shifts(self, ascans: int) -> NDArray[np.float32]:
         """Each A-scan's sweep timing error δ_a (raw samples, Gaussian, rms
@@ -314,11 +450,63 @@ class SpectralModel:
         self.acquisitions += 1
         return key
 
+    def volume_counts(self, layer: VolumeLayer) -> VolumeLayer:
+        """A layer's profile from √reflectance into fringe counts: × counts_unit × the depth
+        factor (roll-off, receiver), linear in j between the layer's first and last sample (the
+        factor changes by < 1 % over a 2 mm layer: `sim_rolloff_6db_mm` 7 mm)."""
+        n = layer.profile.shape[1]
+        z0 = np.nan_to_num(layer.depth_mm)
+        f0 = self.depth_factor(z0)
+        f1 = self.depth_factor(z0 + (n - 1) * layer.dz_mm)
+        ramp = np.linspace(0.0, 1.0, n, dtype=np.float32)
+        scale = self.cfg.sim_counts_unit_reflectance * (
+            f0[:, None] + (f1 - f0)[:, None] * ramp).astype(np.float32)
+        return VolumeLayer(layer.depth_mm, (layer.profile * scale).astype(np.complex64),
+                           layer.dz_mm)
+
+    def _tables(self, length: int, dz_mm: float) -> _VolumeTables:
+        key = (length, float(dz_mm))
+        t = self._volume_cache.get(key)
+        if t is None:
+            t = self._volume_cache[key] = _volume_tables(self.two_dk, length, dz_mm)
+        return t
+
+    def _add_volume(self, layer: VolumeLayer, shift: NDArray, acc: NDArray) -> None:
+        """Add one layer's fringes (its profile in counts) to the accumulator: the profile's
+        spectrum by FFT on a uniform grid, interpolated to each sample's true k."""
+        import scipy.fft
+
+        prof = np.asarray(layer.profile, dtype=np.complex64)
+        n_a, length = prof.shape
+        t = self._tables(length, layer.dz_mm)
+        m_len, half = t.fft_length, length // 2
+        zc = np.asarray(layer.depth_mm, dtype=np.float64) + half * layer.dz_mm  # mode 0's depth
+        theta0 = np.mod(2 * self.k_c * np.nan_to_num(zc), 2 * math.pi).astype(np.float32)
+        spec = np.zeros((n_a, m_len), dtype=np.complex64)
+        modes = np.mod(np.arange(length) - half, m_len)
+        spec[:, modes] = prof * t.inv_kernel_ft
+        grid = scipy.fft.ifft(spec, axis=1, norm="forward", workers=1)
+        grid = np.concatenate([grid, grid[:, :NUFFT_TAPS]], axis=1).astype(np.complex64)
+        zc32 = zc.astype(np.float32)
+        dz = np.float32(layer.dz_mm)
+        if HAVE_NUMBA:
+            _volume_numba(self.two_dk, self.phi, self.d_two_dk, shift, zc32, theta0, grid,
+                          t.first_tap, t.weights, t.dweights, dz, acc)
+        else:  # pragma: no cover - numpy fallback, slow
+            for a in np.flatnonzero(~np.isnan(zc)):
+                dx = shift[a] * self.d_two_dk * dz
+                taps = grid[a][t.first_tap[:, None] + np.arange(NUFFT_TAPS)]
+                g = np.sum(taps * (t.weights + dx[:, None] * t.dweights), axis=1)
+                th = theta0[a] + (self.two_dk + shift[a] * self.d_two_dk) * zc32[a] + self.phi
+                acc[a] += np.cos(th) * g.real - np.sin(th) * g.imag
+
     def synthesize(
-        self, depth_mm: NDArray, amp_counts: NDArray, out: NDArray[np.uint16] | None = None
+        self, depth_mm: NDArray, amp_counts: NDArray, out: NDArray[np.uint16] | None = None,
+        volume: Sequence[VolumeLayer] = (),
     ) -> NDArray[np.uint16]:
         """Raw samples (A-scans, N) uint16 for reflectors at optical depths `depth_mm` (A-scans,
-        C) with fringe amplitudes `amp_counts` (A-scans, C; 0 = absent)."""
+        C) with fringe amplitudes `amp_counts` (A-scans, C; 0 = absent), plus the scattering
+        `volume` layers (profiles in counts: `volume_counts`)."""
         depth = np.asarray(depth_mm, dtype=np.float64)
         amp = np.asarray(amp_counts, dtype=np.float32)
         if depth.ndim != 2 or depth.shape != amp.shape:
@@ -336,6 +524,8 @@ class SpectralModel:
             k_row = np.empty(self.samples, dtype=np.float32)
             _fringes_numba(self.two_dk, self.phi, self.d_two_dk, shift, d32, theta0, amp, acc,
                            k_row)
+            for layer in volume:
+                self._add_volume(layer, shift, acc)
             _quantize_numba(acc, self.env, self.base, self.sigma, np.uint64(key), self.top, out)
         else:  # pragma: no cover - numpy fallback, slow
             acc[:] = 0
@@ -346,6 +536,8 @@ class SpectralModel:
                     x = (theta0[rows, c, None] + (self.two_dk + sh * self.d_two_dk)
                          * d32[rows, c, None] + self.phi)
                     acc[rows] += amp[rows, c, None] * np.cos(x)
+            for layer in volume:
+                self._add_volume(layer, shift, acc)
             noise = _noise_numpy(key, n_a, self.samples)
             v = np.floor(self.base + self.env * acc + self.sigma * noise + 0.5)
             out[:] = np.clip(v, 0, self.top).astype(np.uint16)
