@@ -102,7 +102,8 @@ def test_db_lut_maps_power_to_the_documented_range():
     for db in (-40.0, -25.0, 0.0, 10.0, 45.0, 60.0):
         power = np.array([10 ** (db / 10)], dtype=np.float32)
         got = int(lut[power.view(np.uint32)[0] >> P.LUT_SHIFT])
-        want = np.clip(round((db - CFG.display_min_db) * 255 / 70.0), 0, 255)
+        span = CFG.display_max_db - CFG.display_min_db  # the configured range (was 70 dB)
+        want = np.clip(round((db - CFG.display_min_db) * 255 / span), 0, 255)
         assert abs(got - want) <= 1
     assert lut[0] == 0
     assert P.u8_to_db(255, CFG) == pytest.approx(CFG.display_max_db)

@@ -139,7 +139,12 @@ def test_axial_convention_matches_simworld_errors():
     line = scan.line(CFG, ascans=256)
     for _ in range(3):
         img = proc.bscan(dig.read(line, 0, 1.99).data)
-    a = metrics.bscan_apex(img, CFG, proc.pixel_mm)
+    # the rolling background of three identical B-scans holds 1/256 of the apex reflex (≈ 8 dB
+    # re one count, 48 dB under it) at the apex depth in every A-scan: noise + 15 dB meets it in
+    # scattered peripheral A-scans and the parabola fit takes them (measured: 13.6 µm off with
+    # the volume speckle of issue 12 item 5); 30 dB clears it (measured 2.7 µm, as the exact
+    # background gives)
+    a = metrics.bscan_apex(img, CFG, proc.pixel_mm, margin_db=30.0)
     assert a.depth_mm - cfg.sim.scanner.apex_target_depth_mm == pytest.approx(axial, abs=0.01)
     assert a.lateral_mm[0] == pytest.approx(lateral[0], abs=0.05)  # apex at the pupil's y
 

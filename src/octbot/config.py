@@ -571,14 +571,16 @@ class EyeAnatomy:
     # stays visible as in clinical anterior-segment OCT)
     surface_diffuse_reflectance: float = _f(ge=0, le=1)
     surface_diffuse_power: float = _f(ge=0, le=1000)  # cos^1000 is already a mirror's lobe
-    # per speckle scatterer at the iris's front (assumed)
-    iris_scatter_reflectance: float = _f(ge=0, le=1)
-    # per scatterer in the corneal stroma (assumed)
-    stroma_scatter_reflectance: float = _f(ge=0, le=1)
-    # per scatterer, the white sclera beyond the limbus (assumed)
-    sclera_reflectance: float = _f(ge=0, le=1)
-    # lateral correlation of the speckle ≈ half the 43 µm spot (1 mm would be no speckle at all)
-    speckle_grain_mm: float = _f(gt=0, le=1)
+    # volume backscatter: the fraction of the light that a millimetre of (geometric) path returns
+    # into the fibre, R' = μ_s·p(π)·Ω (single scattering; sources in configs/sim.toml); bounds:
+    # 1/mm would be a mirror every millimetre
+    stroma_backscatter_per_mm: float = _f(ge=0, le=1)
+    iris_backscatter_per_mm: float = _f(ge=0, le=1)
+    sclera_backscatter_per_mm: float = _f(ge=0, le=1)
+    # attenuation (1/mm, power, each way): the stroma's and the sclera's; the iris's follows its
+    # pigment over iris_thickness_mm. 100/mm: a 10 µm penetration, beyond any tissue at 1 µm
+    stroma_attenuation_per_mm: float = _f(ge=0, le=100)
+    sclera_attenuation_per_mm: float = _f(ge=0, le=100)
 
 
 @dataclass(frozen=True)

@@ -207,7 +207,8 @@ class SimDigitizer:
         if present:
             refl = self.eye.trace(beam_yz, apex, axis, x_zd, x_f)
             amp = self.spectra.amplitude_counts(refl.reflectance, refl.depth_mm)
-            data = self.spectra.synthesize(refl.depth_mm, amp)
+            volume = tuple(self.spectra.volume_counts(layer) for layer in refl.volume)
+            data = self.spectra.synthesize(refl.depth_mm, amp, volume=volume)
         else:
             data = self.spectra.synthesize(np.zeros((n, 1)), np.zeros((n, 1)))
         self.count += 1

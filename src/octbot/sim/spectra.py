@@ -25,6 +25,17 @@ Optical Coherence Tomography, 2008, eq. 2.8, balanced detection so the DC is mos
 
 Samples are rounded and clipped to 12 bits and stored in uint16, as the AlazarTech card delivers.
 
+Scattering volumes (`VolumeLayer`: a complex profile c_j on a uniform optical-depth grid z_0 + j·dz,
+hundreds of scatterers per A-scan) are not summed reflector by reflector: with z_c the layer's
+centre, Σ_j c_j·cos(2k_n z_j + φ_n) = Re[e^{i(2k_n z_c + φ_n)}·G(x_n)], G(x) = Σ_m c_m·e^{imx},
+x_n = 2(k_n − k_c)·dz. G is a type-2 non-uniform FFT: the deapodized profile's FFT on a grid
+oversampled ≥ 2×, interpolated at each sample's nominal x_n with 6 "exponential of semicircle"
+kernel taps (fixed weights per sample), plus the kernel's x-derivative times this A-scan's jitter
+(first order; the layer's depth itself, in the phase ramp, is exact and continuous). Relative
+error 9e-5 rms against the direct float64 sum (that of the float32 phase, as for the discrete
+reflectors), no spur above −60 dB (tests/test_oct_speckle.py). Cost per A-scan and layer: one
+FFT of 2–4× the profile's length and 6 taps per sample, vectorized across A-scans.
+
 Speed: the reflector sum runs in one numba kernel with a vectorizable cosine (range reduction to
 [−π, π] and a degree-14 even polynomial: error < 5e-6), so a 512-A-scan B-scan with ~10 reflectors
 per A-scan costs a few ms; noise comes from a counter-based generator inside the quantizing kernel
@@ -34,6 +45,7 @@ sample, where numpy's generator costs ≈11 ns (15 ms per B-scan).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -147,40 +159,53 @@ if HAVE_NUMBA:
     _S6 = np.float32(1.0 / 6227020800.0)
     _S7 = np.float32(-1.0 / 1307674368000.0)
 
+    # rows padded by 8 floats: a power-of-two row length would put a column's elements in the
+    # same cache set (4 kB aliasing) when read across rows
+    _PAD = 8
+    _BLOCK = 64  # samples per block of the volume kernel's output (64 × 512 A-scans: 128 kB)
+
     @numba.njit(nogil=True, fastmath=True, cache=True)
-    def _volume_numba(two_dk, phi, d_two_dk, shift, zc, theta0, grid, l0, wts, dwts, dz,
-                      acc_out):  # type: ignore[no-untyped-def]
-        # acc_out[a, s] += Re[exp(i·θ_a[s])·G_a(x_a[s])]: G_a(x) = Σ_m c_m·e^{i·m·x} of the
-        # layer's profile, interpolated from its (deapodized) FFT grid with the W-tap kernel
-        # weights of the nominal x[s], corrected to first order for this A-scan's sweep shift
-        # (Δx = δ_a·d(2k)/dn·dz: < 0.01 rad at 0.2 samples, so the second order is < 1e-4);
-        # θ_a[s] = 2·k_a[s]·z_c + φ[s] carries the layer's continuous depth exactly, as
-        # _fringes_numba does for a reflector. grid rows hold M + W values (the first W
-        # repeated), so the taps never wrap.
-        n_a = grid.shape[0]
+    def _volume_numba(two_dk, phi, d_two_dk, shift, zc, theta0, grid, l0, wts, dwts, dz, rows,
+                      acc):  # type: ignore[no-untyped-def]
+        # acc[rows[a], s] += Re[exp(i·θ_a[s])·G_a(x_a[s])]: G_a(x) = Σ_m c_m·e^{i·m·x} of
+        # A-scan a's layer profile, interpolated from its deapodized FFT grid (grid[l, re/im, a])
+        # with the 6 kernel weights of the nominal x[s] = 2(k_s − k_c)·dz, corrected to first
+        # order for this A-scan's sweep shift δ_a (Δx = δ_a·d(2k)/dn·dz: < 0.01 rad at δ = 0.2
+        # samples, so the second order is < 1e-4); θ_a[s] = 2·k_a[s]·z_c + φ[s] carries the
+        # layer's continuous depth exactly, as _fringes_numba does for a reflector. The inner
+        # loop runs over A-scans (contiguous in the grid: it vectorizes, the taps unrolled, the
+        # grid padded by 6 rows so they never wrap); each block of samples is then transposed
+        # into acc.
+        n_a = rows.shape[0]
         n_s = two_dk.shape[0]
-        n_w = wts.shape[1]
-        for a in range(n_a):
-            z = zc[a]
-            if z != z:  # nan: no layer on this A-scan
-                continue
-            sh = shift[a]
-            t0 = theta0[a]
-            g = grid[a]
-            acc = acc_out[a]
-            for s in range(n_s):
-                dx = sh * d_two_dk[s] * dz
-                base = l0[s]
-                gr = np.float32(0.0)
-                gi = np.float32(0.0)
-                for w in range(n_w):
-                    c = wts[s, w] + dx * dwts[s, w]
-                    v = g[base + w]
-                    gr += c * v.real
-                    gi += c * v.imag
-                x = t0 + (two_dk[s] + sh * d_two_dk[s]) * z + phi[s]
-                q = x * _INV_2PI
-                r = q - np.floor(q + _HALF)
+        buf = np.empty((_BLOCK, n_a + _PAD), dtype=np.float32)
+        for s in range(n_s):
+            b = s % _BLOCK
+            q = d_two_dk[s] * dz
+            c0, c1, c2 = wts[s, 0], wts[s, 1], wts[s, 2]
+            c3, c4, c5 = wts[s, 3], wts[s, 4], wts[s, 5]
+            e0, e1, e2 = dwts[s, 0] * q, dwts[s, 1] * q, dwts[s, 2] * q
+            e3, e4, e5 = dwts[s, 3] * q, dwts[s, 4] * q, dwts[s, 5] * q
+            k0 = two_dk[s]
+            dk = d_two_dk[s]
+            ph = phi[s]
+            g = grid[l0[s]:l0[s] + 6]
+            o = buf[b]
+            for a in range(n_a):
+                sh = shift[a]
+                w0 = c0 + sh * e0
+                w1 = c1 + sh * e1
+                w2 = c2 + sh * e2
+                w3 = c3 + sh * e3
+                w4 = c4 + sh * e4
+                w5 = c5 + sh * e5
+                gr = (w0 * g[0, 0, a] + w1 * g[1, 0, a] + w2 * g[2, 0, a] + w3 * g[3, 0, a]
+                      + w4 * g[4, 0, a] + w5 * g[5, 0, a])
+                gi = (w0 * g[0, 1, a] + w1 * g[1, 1, a] + w2 * g[2, 1, a] + w3 * g[3, 1, a]
+                      + w4 * g[4, 1, a] + w5 * g[5, 1, a])
+                x = theta0[a] + (k0 + sh * dk) * zc[a] + ph
+                qq = x * _INV_2PI
+                r = qq - np.floor(qq + _HALF)
                 y = r * _2PI
                 y2 = y * y
                 p = _C7
@@ -199,7 +224,47 @@ if HAVE_NUMBA:
                 t = t * y2 + _S2
                 t = t * y2 + _S1
                 t = (t * y2 + _ONE) * y
-                acc[s] += p * gr - t * gi
+                o[a] = p * gr - t * gi
+            if b == _BLOCK - 1 or s == n_s - 1:  # the block, transposed into acc
+                s0 = s - b
+                for a in range(n_a):
+                    row = acc[rows[a]]
+                    for i in range(b + 1):
+                        row[s0 + i] += buf[i, a]
+
+    @numba.njit(nogil=True, fastmath=True, cache=True)
+    def _volume_fill_numba(prof, rows, gain0, gain1, inv_ft, half, spec):  # type: ignore[no-untyped-def]
+        # spec[a, (j − half) mod M] = profile[rows[a], j] · gain (linear in j from gain0 to
+        # gain1 over the whole profile: counts per √R, the depth factor) / Φ(mode j), j < J
+        n_j = inv_ft.shape[0]
+        n_full = prof.shape[1]
+        n_m = spec.shape[1]
+        inv = np.float32(1.0 / max(n_full - 1, 1))
+        for a in range(rows.shape[0]):
+            r = rows[a]
+            g0 = gain0[r]
+            dg = gain1[r] - g0
+            out = spec[a]
+            for j in range(n_j):
+                m = j - half
+                if m < 0:
+                    m += n_m
+                out[m] = prof[r, j] * (inv_ft[j] * (g0 + dg * (np.float32(j) * inv)))
+
+    @numba.njit(nogil=True, cache=True)
+    def _split_transposed_numba(grid, out):  # type: ignore[no-untyped-def]
+        # out[l, 0, a], out[l, 1, a] = re, im of grid[a, l mod M] (out: M + taps rows), 16
+        # A-scans at a time: each grid row is read along l, the 16 columns written stay in L1
+        n_a, n_m = grid.shape
+        n_l = out.shape[0]
+        for a0 in range(0, n_a, 16):
+            a1 = min(a0 + 16, n_a)
+            for gl in range(n_l):
+                lm = gl if gl < n_m else gl - n_m
+                for a in range(a0, a1):
+                    v = grid[a, lm]
+                    out[gl, 0, a] = v.real
+                    out[gl, 1, a] = v.imag
 
 
 def _noise_numpy(key: int, n_a: int, n_s: int) -> NDArray[np.float32]:
@@ -312,13 +377,18 @@ class VolumeLayer:
     depth_mm: NDArray[np.float64]  # (A-scans,)
     profile: NDArray[np.complex64]  # (A-scans, J)
     dz_mm: float
+    # samples filled per A-scan (None: all J); the FFT need only span the longest
+    count: NDArray[np.int64] | None = None
+    # counts per √reflectance at the first and last sample (None: the profile is in counts)
+    gain0: NDArray[np.float32] | None = None
+    gain1: NDArray[np.float32] | None = None
 
 
 # Volume synthesis (a non-uniform FFT of type 2, after Dutt & Rokhlin, SIAM J. Sci. Comput. 14,
 # 1368 (1993), with the "exponential of semicircle" kernel of Barnett, Magland & af Klinteberg,
 # SIAM J. Sci. Comput. 41, C479 (2019)): NUFFT_TAPS = 6 taps on a grid oversampled ≥ 2× give a
 # relative error ≈ 1e-5 (measured in tests/test_oct_speckle.py), far below the noise.
-NUFFT_TAPS = 6
+NUFFT_TAPS = 6  # _volume_numba unrolls exactly 6
 NUFFT_BETA = 2.30 * NUFFT_TAPS  # the kernel's width parameter for 2× oversampling (Barnett 2019)
 
 
@@ -347,7 +417,7 @@ class _VolumeTables:
 
 
 def _volume_tables(two_dk: NDArray, length: int, dz_mm: float) -> _VolumeTables:
-    m_len = 1 << max(int(math.ceil(math.log2(2 * length))), 4)
+    m_len = 1 << max(math.ceil(math.log2(2 * length)), 4)
     h = 2 * math.pi / m_len
     # Φ(ω) = ∫ φ(t)·cos(ωt) dt over the kernel's support (Gauss–Legendre, 64 nodes: exact to
     # float64 rounding for this smooth kernel)
@@ -451,18 +521,16 @@ class SpectralModel:
         return key
 
     def volume_counts(self, layer: VolumeLayer) -> VolumeLayer:
-        """A layer's profile from √reflectance into fringe counts: × counts_unit × the depth
-        factor (roll-off, receiver), linear in j between the layer's first and last sample (the
-        factor changes by < 1 % over a 2 mm layer: `sim_rolloff_6db_mm` 7 mm)."""
+        """The layer with its √reflectance → counts gains: counts_unit × the depth factor
+        (roll-off, receiver) at its first and last sample, applied linearly in j in between
+        (the factor changes by < 1 % over a 2 mm layer at `sim_rolloff_6db_mm` 7 mm)."""
         n = layer.profile.shape[1]
         z0 = np.nan_to_num(layer.depth_mm)
-        f0 = self.depth_factor(z0)
-        f1 = self.depth_factor(z0 + (n - 1) * layer.dz_mm)
-        ramp = np.linspace(0.0, 1.0, n, dtype=np.float32)
-        scale = self.cfg.sim_counts_unit_reflectance * (
-            f0[:, None] + (f1 - f0)[:, None] * ramp).astype(np.float32)
-        return VolumeLayer(layer.depth_mm, (layer.profile * scale).astype(np.complex64),
-                           layer.dz_mm)
+        unit = self.cfg.sim_counts_unit_reflectance
+        g0 = unit * self.depth_factor(z0)
+        g1 = unit * self.depth_factor(z0 + (n - 1) * layer.dz_mm)
+        return dataclasses.replace(layer, gain0=g0.astype(np.float32),
+                                   gain1=g1.astype(np.float32))
 
     def _tables(self, length: int, dz_mm: float) -> _VolumeTables:
         key = (length, float(dz_mm))
@@ -472,33 +540,64 @@ class SpectralModel:
         return t
 
     def _add_volume(self, layer: VolumeLayer, shift: NDArray, acc: NDArray) -> None:
-        """Add one layer's fringes (its profile in counts) to the accumulator: the profile's
-        spectrum by FFT on a uniform grid, interpolated to each sample's true k."""
+        """Add one layer's fringes to `acc` (A-scans, samples): the profile's spectrum by FFT on
+        a uniform grid, interpolated to each sample's true k (a type-2 NUFFT). A-scans are
+        grouped by their profile's length (the next power of two, ≥ 64), so that each FFT spans
+        only what its A-scans hold (the thin central stroma beside the long oblique periphery)."""
+        ok = ~np.isnan(layer.depth_mm)
+        full = layer.profile.shape[1]
+        if layer.count is None:
+            self._add_volume_rows(layer, np.flatnonzero(ok), full, shift, acc)
+            return
+        count = np.where(ok, layer.count, 0)
+        bucket = 1 << np.maximum(np.ceil(np.log2(np.maximum(count, 1))), 6).astype(np.int64)
+        for length in np.unique(bucket[count > 0]):
+            rows = np.flatnonzero((bucket == length) & (count > 0))
+            self._add_volume_rows(layer, rows, min(int(length), full), shift, acc)
+
+    def _add_volume_rows(self, layer: VolumeLayer, rows: NDArray, length: int, shift: NDArray,
+                         acc: NDArray) -> None:
+        """`_add_volume` for these A-scans, their profiles' first `length` samples."""
         import scipy.fft
 
+        if rows.size == 0:
+            return
         prof = np.asarray(layer.profile, dtype=np.complex64)
-        n_a, length = prof.shape
+        n_a = prof.shape[0]
         t = self._tables(length, layer.dz_mm)
         m_len, half = t.fft_length, length // 2
-        zc = np.asarray(layer.depth_mm, dtype=np.float64) + half * layer.dz_mm  # mode 0's depth
-        theta0 = np.mod(2 * self.k_c * np.nan_to_num(zc), 2 * math.pi).astype(np.float32)
-        spec = np.zeros((n_a, m_len), dtype=np.complex64)
-        modes = np.mod(np.arange(length) - half, m_len)
-        spec[:, modes] = prof * t.inv_kernel_ft
-        grid = scipy.fft.ifft(spec, axis=1, norm="forward", workers=1)
-        grid = np.concatenate([grid, grid[:, :NUFFT_TAPS]], axis=1).astype(np.complex64)
+        zc = layer.depth_mm[rows] + half * layer.dz_mm  # mode 0's depth
+        theta0 = np.mod(2 * self.k_c * zc, 2 * math.pi).astype(np.float32)
+        ones = np.ones(n_a, dtype=np.float32)
+        g0 = ones if layer.gain0 is None else np.asarray(layer.gain0, dtype=np.float32)
+        g1 = ones if layer.gain1 is None else np.asarray(layer.gain1, dtype=np.float32)
+        spec = np.zeros((rows.size, m_len), dtype=np.complex64)
+        if HAVE_NUMBA:
+            _volume_fill_numba(prof, rows, g0, g1, t.inv_kernel_ft, half, spec)
+        else:  # pragma: no cover - numpy fallback
+            ramp = (np.arange(length) / max(prof.shape[1] - 1, 1)).astype(np.float32)
+            gain = g0[rows, None] + (g1 - g0)[rows, None] * ramp
+            spec[:, np.mod(np.arange(length) - half, m_len)] = (prof[rows, :length] * gain
+                                                                * t.inv_kernel_ft)
+        grid = scipy.fft.ifft(spec, axis=1, norm="forward", workers=1, overwrite_x=True)
+        shift = np.asarray(shift)[rows]
         zc32 = zc.astype(np.float32)
         dz = np.float32(layer.dz_mm)
         if HAVE_NUMBA:
-            _volume_numba(self.two_dk, self.phi, self.d_two_dk, shift, zc32, theta0, grid,
-                          t.first_tap, t.weights, t.dweights, dz, acc)
+            # (grid point, A-scan), padded rows (see _PAD)
+            g = np.empty((m_len + NUFFT_TAPS, 2, rows.size + _PAD), dtype=np.float32)
+            _split_transposed_numba(grid, g)
+            _volume_numba(self.two_dk, self.phi, self.d_two_dk, shift, zc32, theta0, g,
+                          t.first_tap, t.weights, t.dweights, dz, rows, acc)
         else:  # pragma: no cover - numpy fallback, slow
-            for a in np.flatnonzero(~np.isnan(zc)):
-                dx = shift[a] * self.d_two_dk * dz
-                taps = grid[a][t.first_tap[:, None] + np.arange(NUFFT_TAPS)]
-                g = np.sum(taps * (t.weights + dx[:, None] * t.dweights), axis=1)
-                th = theta0[a] + (self.two_dk + shift[a] * self.d_two_dk) * zc32[a] + self.phi
-                acc[a] += np.cos(th) * g.real - np.sin(th) * g.imag
+            taps = (t.first_tap[:, None] + np.arange(NUFFT_TAPS)) % m_len
+            g = grid.T[taps]  # (N, W, A)
+            dx = self.d_two_dk[:, None] * dz * shift[None, :]  # (N, A)
+            val = (np.einsum("nw,nwa->na", t.weights, g)
+                   + dx * np.einsum("nw,nwa->na", t.dweights, g))
+            th = theta0 + (self.two_dk[:, None] + shift[None, :] * self.d_two_dk[:, None]) * zc32
+            th = th + self.phi[:, None]
+            acc[rows] += (np.cos(th) * val.real - np.sin(th) * val.imag).T
 
     def synthesize(
         self, depth_mm: NDArray, amp_counts: NDArray, out: NDArray[np.uint16] | None = None,
