@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from octbot.oct import config as oct_config
-from octbot.oct import psf, scan
+from octbot.oct import scan
 from octbot.oct.processing import Processor
+from octbot.sim import psf
 from octbot.sim import spectra as S
 from octbot.sim.digitizer import SimDigitizer, aligned_geometry, static_geometry
 from octbot.sim.eye_model import EyeModel
