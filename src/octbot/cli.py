@@ -45,6 +45,7 @@ async def _serve(
     listener: socket.socket | None,
     duration: float | None,
     as_json: bool = False,
+    record: Path | None = None,
 ) -> int:
     """The daemon, with the console on `listener` (already bound; None: headless)."""
     from octbot.clock import PreciseClock
@@ -55,7 +56,8 @@ async def _serve(
     sys.setswitchinterval(0.0005)
     clock = PreciseClock()
     try:
-        daemon = Daemon(cfg, clock, out=sys.stdout)  # may refuse an input (a motion profile)
+        # may refuse an input (a motion profile)
+        daemon = Daemon(cfg, clock, out=sys.stdout, record=record)
     except BaseException:
         clock.close()
         raise
@@ -126,8 +128,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if args.port is not None:
             overrides["daemon"]["port"] = args.port
     cfg = _load(args, overrides)
-    if args.record:
-        raise ConfigError("--record needs the recorder, which is not built yet")
+    if args.record is not None and args.record.exists() and not args.record.is_dir():
+        raise ConfigError(f"--record {args.record}: not a folder")
     listener = None
     if not args.headless:
         from octbot.ui import door
@@ -136,13 +138,47 @@ def cmd_serve(args: argparse.Namespace) -> int:
         # 2 (door.BindError), at once, and the console gets exactly this port or none
         listener = door.bind(cfg.daemon.host, cfg.daemon.port)
         try:
-            return asyncio.run(_serve(cfg, listener, args.duration, args.json))
+            return asyncio.run(_serve(cfg, listener, args.duration, args.json, args.record))
         except door.DoorError as exc:
             print(f"octbot: error: {exc}", file=sys.stderr)
             return 1
         finally:
             listener.close()
-    return asyncio.run(_serve(cfg, None, args.duration, args.json))
+    return asyncio.run(_serve(cfg, None, args.duration, args.json, args.record))
+
+
+# ------------------------------------------------------------------------------- replay, export
+def cmd_replay(args: argparse.Namespace) -> int:
+    from octbot.record import reader
+
+    if args.recover is not None:
+        n = reader.recover(args.file, args.recover)
+        print(f"octbot replay: {n} messages of {args.file} rewritten whole into {args.recover}")
+        return 0
+    if not args.rerun:
+        raise ConfigError("replay in the console is not built yet: use --rerun (or --recover)")
+    from octbot.experiments.rerun import rerun
+
+    rec = reader.read(args.file)
+    cfg = None if args.config is None else config_mod.load(args.config)
+    result = rerun(rec, cfg)
+    for line in result.report():
+        print(line)
+    if args.json:
+        print(json.dumps(result.summary()))
+    return 0 if (cfg is not None or result.mismatches == 0) else 1
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from octbot.record import export, reader
+
+    if args.volumes is None:
+        raise ConfigError("export needs --volumes DIR")
+    written = export.export_volumes(reader.read(args.file), args.volumes)
+    for path in written:
+        print(path)
+    print(f"octbot export: {len(written)} volumes into {args.volumes}")
+    return 0
 
 
 # ----------------------------------------------------------------------------------- experiment
@@ -532,6 +568,24 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--parent-pid", type=int, metavar="PID",
                    help="stop once process PID is no longer the parent (for a spawned twin)")
     r.set_defaults(func=cmd_sim_robot)
+
+    rp = sub.add_parser("replay", help="a recorded session: re-run through the controller "
+                        "(--rerun), or its summary recovered (--recover)")
+    rp.add_argument("file", type=Path, help="an .mcap recording of `serve --record`")
+    rp.add_argument("--rerun", action="store_true",
+                    help="feed the recorded inputs through the controller and compare")
+    rp.add_argument("--json", action="store_true",
+                    help="last line: {\"messages_compared\", \"mismatches\"}")
+    rp.add_argument("--config", type=Path,
+                    help="re-run under this config (another controller) instead of the recorded")
+    rp.add_argument("--recover", type=Path, metavar="OUT",
+                    help="write what is readable of a truncated file into a complete one")
+    rp.set_defaults(func=cmd_replay)
+
+    x = sub.add_parser("export", help="a recording's OCT volumes as NumPy + JSON sidecars")
+    x.add_argument("file", type=Path)
+    x.add_argument("--volumes", type=Path, metavar="DIR", help="the folder to write them into")
+    x.set_defaults(func=cmd_export)
 
     k = sub.add_parser("check", help="check one device of [rig] alone on its driver (no motion)")
     k.add_argument("device", choices=CHECKS)

@@ -804,6 +804,46 @@ class DaemonConfig:
     realtime: bool
 
 
+# ---------------------------------------------------------------------------------------- record
+COMPRESSIONS = ("zstd", "lz4", "none")
+IMAGE_FORMATS = ("jpeg", "png")
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """The session recorder (record/): where the console's Record toggle writes, how often the
+    file is flushed, and how much of each image stream it keeps."""
+
+    dir: str  # the folder the console's Record toggle writes into (`serve --record DIR` overrides)
+    # a chunk is closed and the file flushed at least this often: what a kill -9 may lose
+    flush_period_s: float = _f(gt=0.0, le=5.0)
+    chunk_bytes: int = _f(ge=1024)
+    compression: str
+    # SharedState's latest samples (galvo, stage, trackers, health) are read this often
+    poll_period_s: float = _f(ge=0.001, le=1.0)
+    health_period_s: float = _f(ge=0.05)
+    # one FrameTransform of the scanner (the 3D rig in Foxglove) per this many robot samples
+    tf_every: int = _f(ge=1)
+    # image messages waiting for the writer; past it, an image is dropped (and counted)
+    image_queue: int = _f(ge=1)
+    # control/state messages waiting for the writer; never dropped: past it the writer has
+    # fallen a long way behind, and the recording stops with an error (the rig goes on)
+    control_queue: int = _f(ge=1000)
+    bscan_every: int = _f(ge=1)  # keep every Nth live B-scan (volumes' B-scans are all kept)
+    eye_camera_every: int = _f(ge=1)  # keep every Nth frame of each eye camera
+    pupil_camera_every: int = _f(ge=1)
+    eye_camera_format: str  # the eye cameras' colour (depth is always 16-bit PNG, lossless)
+    pupil_camera_format: str  # the pupil cameras' grey frames
+    jpeg_quality: int = _f(ge=1, le=100)
+
+    def __post_init__(self) -> None:
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}")
+        for name in ("eye_camera_format", "pupil_camera_format"):
+            if getattr(self, name) not in IMAGE_FORMATS:
+                raise ValueError(f"{name} must be one of {', '.join(IMAGE_FORMATS)}")
+
+
 # ------------------------------------------------------------------------------------------- rig
 # Which backend drives each device: a tagged table per device (`kind`), matched once, in
 # `daemon.build_rig`. "sim" is the built-in in-process twin (its plant lives in `[sim]`); the
@@ -1092,6 +1132,7 @@ class Config:
     oct: OctConfig
     ui: UiConfig
     rig: RigConfig
+    record: RecordConfig
     source: str = field(default="<built-in>", compare=False)
 
     @property

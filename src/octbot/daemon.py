@@ -30,6 +30,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Literal, TextIO
 
 import numpy as np
@@ -51,6 +52,7 @@ from octbot.control.loop import ControlLoop, OperatorInputs
 from octbot.control.safety import SafetySupervisor
 from octbot.control.watchdog import LoopWatchdog
 from octbot.hw.protocols import Device, GalvoOffsets, ReferenceArm, Robot
+from octbot.record.recorder import Recorder
 from octbot.state import SharedState
 
 if TYPE_CHECKING:
@@ -63,6 +65,7 @@ log = logging.getLogger("octbot.daemon")
 NO_ARGUMENT = frozenset(
     {"arm", "withdraw", "stop", "reset", "clear-fault", "acquire", "leave", "return"}
 )
+RECORD_VALUES = ("on", "off")
 
 
 @dataclass
@@ -314,6 +317,7 @@ class Daemon:
     clock: Clock
     out: TextIO | None = None  # where the headless status line goes (None: nowhere)
     state: SharedState = field(default_factory=SharedState)
+    record: Path | None = None  # `serve --record DIR`: record the session into this folder
 
     def __post_init__(self) -> None:
         self.rig = build_rig(self.cfg, self.clock, self.state)
@@ -344,6 +348,8 @@ class Daemon:
         self.realtime_event_loop = "off"  # the event loop's thread: SCHED_FIFO 40, or why not
         self._saved_policy: tuple[int, int] | None = None
         self.last_summary: dict[str, object] | None = None  # `summary()` as `run()` ended
+        self.recorder: Recorder | None = None  # the recording in progress, or the last one
+        self._recorder_task: asyncio.Task[None] | None = None
 
     # ------------------------------------------------------------------------------ commands
     def command(self, name: str, value: str | None = None) -> None:
@@ -375,8 +381,66 @@ class Daemon:
                 self._oct_command(name, value)
             case "motion" | "leave" | "return":
                 self._sim_command(name, value)
+            case "record":
+                if value not in RECORD_VALUES:
+                    raise ValueError(f"record must be 'on' or 'off', got {value!r}")
+                if value == "on":
+                    self.start_recording()
+                else:
+                    self.stop_recording()
             case _:
                 raise ValueError(f"unknown command {name!r}")
+
+    def journal_command(self, name: str, value: str | None, source: str,
+                        error: str | None) -> None:
+        """A command and who sent it (the console's gate), into the recording."""
+        if self.recorder is not None:
+            self.recorder.command(name, value, source, error)
+
+    # ---------------------------------------------------------------------------- recording
+    def start_recording(self, folder: Path | None = None) -> Path | None:
+        """Start recording into `folder` (default: `record.dir`); a recording in progress goes
+        on. None when it could not start: why is in `recorder.status()` and the health (the
+        session goes on unrecorded)."""
+        if self.recorder is not None and self.recorder.active:
+            return self.recorder.path
+        cameras = [(c, w, f) for dev in self.rig.sensors
+                   for c, w, f in getattr(dev, "record_streams", lambda _cfg: [])(self.cfg)]
+        sup = self.supervisor
+        rec = Recorder(self.cfg, self.state, self.clock,
+                       Path(folder if folder is not None else self.cfg.record.dir),
+                       cameras=cameras, interventions=lambda: (sup.interventions, sup.last),
+                       quiet=self.loop.wait_clear,
+                       # a recording started mid-session cannot be re-run exactly (the
+                       # controller's state at its first step is not in it): the re-run says so
+                       metadata={"loop_cycles_at_start": str(self.loop.stats.cycles)})
+        self.recorder = rec
+        path = rec.start()
+        if path is None:
+            return None
+        for dev in self.rig.sensors:
+            if hasattr(dev, "on_frame"):
+                dev.on_frame = rec.frame
+        self.loop.tap = rec.step
+        with contextlib.suppress(RuntimeError):  # no running loop: the poll starts in start()
+            self._recorder_task = asyncio.get_running_loop().create_task(
+                    rec.run(), name="recorder")
+        if self.out is not None:
+            print(f"recording to {path}", file=self.out, flush=True)
+        return path
+
+    def stop_recording(self) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        self.loop.tap = None
+        for dev in self.rig.sensors:
+            if hasattr(dev, "on_frame"):
+                dev.on_frame = None
+        if self._recorder_task is not None:
+            self._recorder_task.cancel()
+            self._recorder_task = None
+        rec.stop()
 
     def _oct_command(self, name: str, value: str | None) -> None:
         oct_ = self.rig.oct
@@ -426,6 +490,8 @@ class Daemon:
             raise ValueError(f"cannot clear the fault: {', '.join(down)} stopped; restart octbot")
         with self.loop.lock:  # the controller is the loop's: not in the middle of its step
             self.controller.clear_fault()  # raises while the robot's feedback is still bad
+            if self.recorder is not None:  # between two steps: the re-run clears it there too
+                self.recorder.event(self.clock.now(), "clear-fault")
             if halted is not None and self.watchdog is not None:
                 # the loop commands again (the stall has passed): the robot may follow it again
                 self.rig.robot.resume()
@@ -476,6 +542,10 @@ class Daemon:
             gc.collect()
             gc.freeze()
             self._frozen = True
+        if self.record is not None:
+            self.start_recording(self.record)
+        if self.recorder is not None and self.recorder.active and self._recorder_task is None:
+            self._recorder_task = asyncio.create_task(self.recorder.run(), name="recorder")
         self.loop_task = asyncio.create_task(self.loop.run(), name="control-loop")
         self.loop_task.add_done_callback(self._loop_done)
         self._tasks.append(self.loop_task)
@@ -513,6 +583,10 @@ class Daemon:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
+        try:
+            self.stop_recording()  # the loop has stopped: every step it made is queued
+        except Exception:  # closing the file must not keep the devices from closing
+            log.exception("closing the recording failed")
         for dev in reversed(self.rig.devices):  # the reverse of the start's order
             with contextlib.suppress(Exception):
                 await dev.close()
@@ -583,6 +657,8 @@ class Daemon:
         link_stats = getattr(self.rig.robot, "link_stats", None)
         if callable(link_stats):
             out["egm"] = link_stats()
+        if self.recorder is not None:
+            out["record"] = self.recorder.status()
         return out
 
     def status_line(self) -> str:

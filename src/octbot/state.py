@@ -203,8 +203,10 @@ class SharedState:
     galvo: Slot[GalvoState] = field(default_factory=lambda: Slot("galvo"))
     stage: Slot[StageState] = field(default_factory=lambda: Slot("stage"))
     control: Slot[ControlStatus] = field(default_factory=lambda: Slot("control", history=2500))
-    bscan: Slot[BScanImage] = field(default_factory=lambda: Slot("bscan"))
-    volume: Slot[VolumeImages] = field(default_factory=lambda: Slot("volume"))
+    # a short history for the recorder, which reads it every record.poll_period_s: a volume's
+    # B-scans come faster than one per poll, and each one is kept
+    bscan: Slot[BScanImage] = field(default_factory=lambda: Slot("bscan", history=64))
+    volume: Slot[VolumeImages] = field(default_factory=lambda: Slot("volume", history=4))
     health: dict[str, DeviceHealth] = field(default_factory=dict)
     faults: list[str] = field(default_factory=list)
 

@@ -380,6 +380,13 @@ class ControlLoop:
         self.aside: StepAside | None = None  # the event loop stepping aside (its own thread)
         self._report: Callable[[str], None] = self._report_here
         self._health: tuple[DeviceHealth, ...] = ()  # state.health's entries, as last copied
+        # the recorder's tap (record/recorder.py `Recorder.step`): every step's input, output,
+        # published status and whether it was held, on the loop's thread; it must not wait (a
+        # deque append). None: no recording.
+        self.tap: Callable[[ControlInput, ControlOutput | None, ControlStatus | None, bool],
+                           None] | None = None
+        self._inp: ControlInput | None = None  # the step's snapshot, for the tap
+        self._held = False
 
     def wait_clear(self) -> None:
         """For the daemon's other GIL-taking threads (not the watchdog): wait while a cycle is in
@@ -426,10 +433,13 @@ class ControlLoop:
                     self._report(message)
                     self.ops.latch_fault(message)
                     break
+        self._inp, self._held = None, False
         try:
-            out = self.controller.run_step(snapshot(self.state, now, self.ops, late_s))
+            self._inp = inp = snapshot(self.state, now, self.ops, late_s)
+            out = self.controller.run_step(inp)
         except Exception as exc:  # a bug, or a library raising where it should return
             self.stats.step_errors += 1
+            self._held = True
             message = f"controller step failed: {type(exc).__name__}: {exc}"
             if self.ops.fault is None:
                 log.exception("%s — holding the last safe command", message)
@@ -445,28 +455,32 @@ class ControlLoop:
             self.ops.latch_fault(out.fault)
         return out
 
-    def _publish(self, out: ControlOutput, now: float) -> None:
+    def _publish(self, out: ControlOutput, now: float) -> ControlStatus:
         cmd = out.command
         self.last_command_s = time.monotonic()
-        self.state.control.put(
-            ControlStatus(
-                t_s=now,
-                state=out.state.value,
-                mode=out.mode,
-                armed=out.armed,
-                aligned=out.aligned,
-                fault=out.fault,
-                robot_command_mm=cmd.robot_mm,
-                galvo_offset_mm=cmd.galvo_mm,
-                stage_mm=cmd.stage_mm,
-                error_mm=out.error_mm,
-                interventions=self.controller.supervisor.interventions,
-                overruns=self.stats.missed,
-                planner_errors=self.controller.planner_errors,
-                hold=out.hold,
-            ),
-            now,
+        status = ControlStatus(
+            t_s=now,
+            state=out.state.value,
+            mode=out.mode,
+            armed=out.armed,
+            aligned=out.aligned,
+            fault=out.fault,
+            robot_command_mm=cmd.robot_mm,
+            galvo_offset_mm=cmd.galvo_mm,
+            stage_mm=cmd.stage_mm,
+            error_mm=out.error_mm,
+            interventions=self.controller.supervisor.interventions,
+            overruns=self.stats.missed,
+            planner_errors=self.controller.planner_errors,
+            hold=out.hold,
         )
+        self.state.control.put(status, now)
+        return status
+
+    def _tap(self, out: ControlOutput | None, status: ControlStatus | None) -> None:
+        tap, inp = self.tap, self._inp
+        if tap is not None and inp is not None:
+            tap(inp, out, status, self._held)
 
     async def run(self) -> None:
         """Run until cancelled: on the clock's own thread where it has one, else on this loop."""
@@ -486,13 +500,15 @@ class ControlLoop:
             w0 = time.perf_counter()
             out = self._step(now, late)
             stats.step_s.add(time.perf_counter() - w0)
+            status = None
             if out is not None:
                 self.last = out
                 cmd = out.command
                 await self._write(self.robot, cmd.robot_mm)
                 await self._write(self.galvo, cmd.galvo_mm)
                 await self._write(self.stage, cmd.stage_mm)
-                self._publish(out, now)
+                status = self._publish(out, now)
+            self._tap(out, status)
             pacer.done()
 
     async def _run_on_thread(self) -> None:
@@ -522,13 +538,15 @@ class ControlLoop:
         w0 = time.perf_counter()
         out = self._step(now, late)
         self.stats.step_s.add(time.perf_counter() - w0)
+        status = None
         if out is not None:
             self.last = out
             cmd = out.command
             self._write_now(self.robot, cmd.robot_mm)
             self._write_now(self.galvo, cmd.galvo_mm)
             self._write_now(self.stage, cmd.stage_mm)
-            self._publish(out, now)
+            status = self._publish(out, now)
+        self._tap(out, status)
 
 
 def _call_soon(loop: asyncio.AbstractEventLoop, fn: Callable[..., Any], *args: Any) -> None:

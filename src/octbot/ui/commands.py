@@ -54,8 +54,12 @@ def is_loopback(address: str | None) -> bool:
 class CommandGate:
     """Runs operator commands on the daemon's loop, for the clients allowed to send them."""
 
-    def __init__(self, command: Callable[[str, str | None], None], read_only_remote: bool) -> None:
+    def __init__(self, command: Callable[[str, str | None], None], read_only_remote: bool,
+                 journal: Callable[[str, str | None, str, str | None], None] | None = None
+                 ) -> None:
         self._command = command
+        # every command and who sent it, with its outcome (the daemon's recording)
+        self._journal = journal
         self.read_only_remote = read_only_remote
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -84,9 +88,12 @@ class CommandGate:
         self, name: str, value: str | None, caller: Caller
     ) -> concurrent.futures.Future[None] | str:
         refused = self.refusal(name, caller)
-        if refused is not None:
-            return refused
+        source = f"console {caller.address or 'unknown'} token={'yes' if caller.token else 'no'}"
         loop = self._loop
+        if refused is not None:
+            if loop is not None and not loop.is_closed() and self._journal is not None:
+                loop.call_soon_threadsafe(self._journal, name, value, source, f"refused: {refused}")
+            return refused
         if loop is None or loop.is_closed():
             return "the daemon is not running"
         fut: concurrent.futures.Future[None] = concurrent.futures.Future()
@@ -97,12 +104,21 @@ class CommandGate:
             try:
                 self._command(name, value)
             except Exception as exc:  # ValueError for bad input; anything else is reported too
+                self._log(name, value, source, f"{type(exc).__name__}: {exc}")
                 fut.set_exception(exc)
             else:
+                self._log(name, value, source, None)
                 fut.set_result(None)
 
         loop.call_soon_threadsafe(run)
         return fut
+
+    def _log(self, name: str, value: str | None, source: str, error: str | None) -> None:
+        if self._journal is not None:
+            try:
+                self._journal(name, value, source, error)
+            except Exception:  # the journal must not change the command's outcome
+                log.exception("journaling the command %s failed", name)
 
     @staticmethod
     def _outcome(name: str, fut: concurrent.futures.Future[None]) -> str | None:

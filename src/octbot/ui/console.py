@@ -58,7 +58,7 @@ class Console:
         listener: socket.socket | None = None,
     ) -> None:
         self.daemon = daemon
-        self.gate = CommandGate(daemon.command, read_only_remote)
+        self.gate = CommandGate(daemon.command, read_only_remote, journal=daemon.journal_command)
         self.door, self.server = door.open_console(host, port, token, listener, verbose=False)
         self.server.initial_camera.position = (0.1, -1.25, 0.75)
         self.server.initial_camera.look_at = (0.2, 0.0, 0.3)
