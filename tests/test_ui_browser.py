@@ -226,9 +226,8 @@ def test_commands_not_built_yet_show_their_error(rig: LiveRig, page: Any) -> Non
     assert acquire is not None
     page.get_by_role("button", name="Acquire volume").click()
     page.get_by_text(acquire).first.wait_for(timeout=5_000)
-    # no Record control until the recorder exists (a box that always failed is hidden)
-    assert page.get_by_role("checkbox", name="Record").count() == 0
-    assert page.get_by_text("Record", exact=True).count() == 0
+    # the Record toggle is there (record/: the session into record.dir)
+    assert page.get_by_text("Record session", exact=False).count() >= 1
     assert page.get_by_role("button", name="Clear fault").is_visible()
     page.screenshot(path=str(OUT / "console-error.png"))
 

@@ -161,7 +161,9 @@ async def test_button_callbacks_reach_the_daemon_or_say_why_not(
         n = len(client.notes)
         await panels._send("reset")(FakeEvent(None))
         assert daemon.ops.estop and len(client.notes) == n
-        assert not hasattr(panels, "record")  # no Record control until the recorder exists
+        # the Record toggle sends `record on|off` through the same gate; a bad value is refused
+        assert panels.record.value is False
+        assert await panels._run(FakeEvent(client), "record", "maybe") is not None
     finally:
         console.close()
         clock.close()

@@ -832,7 +832,7 @@ class RecordConfig:
     bscan_every: int = _f(ge=1)  # keep every Nth live B-scan (volumes' B-scans are all kept)
     eye_camera_every: int = _f(ge=1)  # keep every Nth frame of each eye camera
     pupil_camera_every: int = _f(ge=1)
-    eye_camera_format: str  # the eye cameras' colour (depth is always 16-bit PNG, lossless)
+    eye_camera_format: str  # the eye cameras' IR image (depth is always 16-bit PNG, lossless)
     pupil_camera_format: str  # the pupil cameras' grey frames
     jpeg_quality: int = _f(ge=1, le=100)
 

@@ -42,6 +42,8 @@ from octbot.tracking.frame_checks import FrameChecks, Verdict
 from octbot.tracking.pupil import PupilParams, PupilResult, PupilTracker
 from octbot.tracking.pupil_geometry import pupil_camera_models
 
+FrameHook = Callable[[str, str, float, np.ndarray], None]
+
 log = logging.getLogger("octbot.tracking")
 T = TypeVar("T")
 
@@ -105,6 +107,13 @@ class EyeCameraTask(AsyncContext):
         self.frozen = False
         self.last: EyeTrack | None = None
         self.log: list[tuple[EyeEstimate, Array | None]] | None = None  # test hook: keep these
+        # the recorder's hook (record/recorder.py `Recorder.frame`): (camera, stream, t_s, image)
+        # of each frame taken; it decimates and queues without waiting. None: no recording
+        self.on_frame: FrameHook | None = None
+
+    def record_streams(self, cfg: Config) -> list[tuple[str, str, str]]:
+        """The image streams a recording declares for this camera: (camera, stream, format)."""
+        return [(self.name, "ir", cfg.record.eye_camera_format), (self.name, "depth", "png")]
 
     def _trackers_for(self, intrinsics: Intrinsics) -> None:
         """The trackers of both eyes for frames with these intrinsics: the camera's nominal ones
@@ -180,6 +189,11 @@ class EyeCameraTask(AsyncContext):
             health.fault = f"{self.name}: frozen ({verdict.problem})" if self.frozen else None
             if verdict.late:
                 continue  # history: the next frame is already on its way
+            hook = self.on_frame
+            if hook is not None:
+                hook(self.name, "ir", frame.t_s, frame.pixels)
+                if frame.depth is not None:
+                    hook(self.name, "depth", frame.t_s, frame.depth)
             tool = None
             if verdict.problem is None:
                 tool = self.tool_mm(state, frame.t_s)  # read with the frame, not in the worker
@@ -228,6 +242,7 @@ class PupilCamerasTask(AsyncContext):
         # one worker for both cameras: they share the tracker's state (the held depth, the
         # inline pupil's ray), so their frames are tracked one at a time
         self.offload = Offload(clock, self.name)
+        self.on_frame: FrameHook | None = None  # the recorder's hook, as EyeCameraTask's
         self.frozen = {"inline": False, "offset": False}
         self.last: PupilResult | None = None
 
@@ -284,6 +299,10 @@ class PupilCamerasTask(AsyncContext):
         frozen = [k for k, v in self.frozen.items() if v]
         health.fault = f"{self.name}: {' and '.join(frozen)} camera frozen" if frozen else None
 
+    def record_streams(self, cfg: Config) -> list[tuple[str, str, str]]:
+        return [(f"pupil_{w}", "grey", cfg.record.pupil_camera_format)
+                for w in ("inline", "offset")]
+
     async def _next_frame(self, which: str, health: DeviceHealth) -> tuple[Frame, Verdict]:
         """The `which` camera's next frame that is not late, checked and counted."""
         camera, checks = ((self.inline, self.inline_checks) if which == "inline"
@@ -293,6 +312,9 @@ class PupilCamerasTask(AsyncContext):
             verdict = checks.check(frame)
             self._note(health, which, verdict)
             if not verdict.late:  # a late one is history: the next is already on its way
+                hook = self.on_frame
+                if hook is not None:
+                    hook(f"pupil_{which}", "grey", frame.t_s, frame.pixels)
                 return frame, verdict
 
     async def _offset_camera(self, health: DeviceHealth) -> None:

@@ -201,8 +201,11 @@ class Panels:
         live = bool(getattr(cfg.daemon, "oct", False) and getattr(cfg.daemon, "oct_live", False))
         self.live = gui.add_checkbox("Live B-scans (aiming cross)", initial_value=live)
         self.live.on_update(self._toggle(self.live, "live"))
-        # No Record control until the recorder exists: a box that always fails ("unknown
-        # command 'record'") only teaches the operator to ignore the console's errors.
+        # the session into one MCAP file in `record.dir` (`record on|off`); the recorder's
+        # counters and its error are its row in the health table ("recorder")
+        self.record = gui.add_checkbox(f"Record session (into {cfg.record.dir})",
+                                       initial_value=False)
+        self.record.on_update(self._toggle(self.record, "record"))
         self.motion = self.speed = None
         if simulated:
             with gui.add_folder("Simulation (mannequin)"):
@@ -373,6 +376,9 @@ class Panels:
             self._last_plot_s = snap.t_s
             self._update_plots(snap.t_s)
         self.rates.update(snap.t_s, snap.devices)
+        recording = any(d.name == "recorder" and d.link == "up" for d in snap.devices)
+        if self.record.value != recording:  # started by --record, or ended by its own failure
+            self.record.value = recording
         if snap.faults_new:
             self._faults.extend(snap.faults_new)
             self.faults.content = faults_html(self._faults)
