@@ -110,7 +110,7 @@ def _record_one_of_each(tmp_path: Path, cfg: config.Config) -> tuple[Path, Share
 
 def test_every_message_type_round_trips(tmp_path: Path) -> None:
     cfg = config.load()
-    path, st, (inp, out, status, depth) = _record_one_of_each(tmp_path, cfg)
+    path, st, (inp, out, _status, depth) = _record_one_of_each(tmp_path, cfg)
     r = reader.read(path)
     assert not r.truncated and r.schema_version == SCHEMA_VERSION
     topics = {m.topic for m in r.messages}
@@ -120,7 +120,7 @@ def test_every_message_type_round_trips(tmp_path: Path) -> None:
     (step,) = r.topic("/control/step")
     assert step.message["input"] == jsonable(inp)
     assert step.message["output"] == jsonable(out)
-    assert step.message["status"] == jsonable(status)
+    assert step.message["status"] == {"interventions": 0, "overruns": 0, "planner_errors": 1}
     (fb,) = r.topic("/robot/feedback")
     assert fb.message["position_mm"] == [400.0, 1.0, 2.0] and fb.message["seq"] == 1
     assert r.topic("/tracking/eye_left")[0].message["right_mm"] is None

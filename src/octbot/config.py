@@ -830,6 +830,7 @@ class RecordConfig:
     # fallen a long way behind, and the recording stops with an error (the rig goes on)
     control_queue: int = _f(ge=1000)
     bscan_every: int = _f(ge=1)  # keep every Nth live B-scan (volumes' B-scans are all kept)
+    bscan_format: str  # the live B-scans' (a volume's raster B-scans are PNG: lossless, exported)
     eye_camera_every: int = _f(ge=1)  # keep every Nth frame of each eye camera
     pupil_camera_every: int = _f(ge=1)
     eye_camera_format: str  # the eye cameras' IR image (depth is always 16-bit PNG, lossless)
@@ -839,7 +840,7 @@ class RecordConfig:
     def __post_init__(self) -> None:
         if self.compression not in COMPRESSIONS:
             raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}")
-        for name in ("eye_camera_format", "pupil_camera_format"):
+        for name in ("eye_camera_format", "pupil_camera_format", "bscan_format"):
             if getattr(self, name) not in IMAGE_FORMATS:
                 raise ValueError(f"{name} must be one of {', '.join(IMAGE_FORMATS)}")
 

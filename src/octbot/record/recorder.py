@@ -84,6 +84,7 @@ class Converter:
         self._last_mode: str | None = None
         self._planner_errors = 0
         self._robot_n = 0
+        self._last_aim: tuple[Any, Any] | None = None
 
     def __call__(self, item: tuple[Any, ...]) -> Iterable[Message]:
         kind = item[0]
@@ -112,14 +113,20 @@ class Converter:
     def _step(self, k: int, inp: Any, out: Any, status: Any, held: bool) -> list[Message]:
         t = inp.t_s
         out_j = None if out is None else jsonable(out)
+        # the status repeats the output; only its own counters are kept
+        st_j = None if status is None else {
+            "interventions": status.interventions, "overruns": status.overruns,
+            "planner_errors": status.planner_errors}
         msgs: list[Message] = [("/control/step", t, {
-            "k": k, "input": jsonable(inp), "output": out_j, "held": held,
-            "status": None if status is None else jsonable(status)})]
-        if out is not None:
-            cmd = out.command
-            msgs.append(("/aiming/command", t, {"t_s": t, "galvo_mm": list(cmd.galvo_mm),
-                                                "stage_mm": float(cmd.stage_mm)}))
-            state = out_j["state"] if out_j is not None else None
+            "k": k, "input": jsonable(inp), "output": out_j, "held": held, "status": st_j})]
+        if out is not None and out_j is not None:
+            cmd = out_j["command"]
+            aim = (cmd["galvo_mm"], cmd["stage_mm"])
+            if aim != self._last_aim:  # the aiming commands when they change
+                self._last_aim = aim
+                msgs.append(("/aiming/command", t, {"t_s": t, "galvo_mm": cmd["galvo_mm"],
+                                                    "stage_mm": cmd["stage_mm"]}))
+            state = out_j["state"]
             if state != self._last_state or out.mode != self._last_mode:
                 msgs.append(("/control/transition", t, {
                     "t_s": t, "from": self._last_state, "to": state, "mode": out.mode,
@@ -150,9 +157,11 @@ class Converter:
     def _bscan(self, stamped: Stamped[BScanImage]) -> list[Message]:
         b = stamped.sample
         rows, cols = b.image_u8.shape[:2]
+        # a volume's B-scans losslessly (export.py stacks them); live ones as configured
+        fmt = "png" if b.kind == "raster" else self.cfg.bscan_format
+        data = _encode_image(b.image_u8, fmt, self.cfg.jpeg_quality)
         return [
-            ("/oct/bscan", b.t_s, compressed_image(b.t_s, f"oct/{b.kind}", "png",
-                                                   _png(b.image_u8))),
+            ("/oct/bscan", b.t_s, compressed_image(b.t_s, f"oct/{b.kind}", fmt, data)),
             ("/oct/bscan_info", b.t_s, {"t_s": b.t_s, "seq": stamped.seq, "kind": b.kind,
                                         "index": b.index, "rows": rows, "cols": cols,
                                         "width_mm": b.width_mm, "depth_mm": b.depth_mm,

@@ -60,7 +60,8 @@ _STEP = _obj({
     "input": {"type": "object", "description": "the ControlInput the step consumed"},
     "output": {"type": ["object", "null"], "description": "its ControlOutput (null: none)"},
     "held": {"type": "boolean", "description": "the step raised; the output is the held command"},
-    "status": {"type": ["object", "null"], "description": "the ControlStatus it published"},
+    "status": {"type": ["object", "null"],
+               "description": "the published ControlStatus' counters (the rest is the output's)"},
 }, "octbot.ControlStep")
 _AIM = _obj({**_T, "galvo_mm": {"type": "array", "items": _NUM}, "stage_mm": _NUM},
             "octbot.AimingCommand")
@@ -135,27 +136,53 @@ def camera_topic(camera: str, what: str) -> Topic:
                  COMPRESSED_IMAGE, image=True)
 
 
+_ATOMS = (str, int, bool, type(None))
+_FIELDS: dict[type, tuple[str, ...]] = {}  # a dataclass's public field names, looked up once
+
+
+def _fields(cls: type) -> tuple[str, ...]:
+    names = _FIELDS.get(cls)
+    if names is None:
+        names = tuple(f.name for f in dataclasses.fields(cls) if not f.name.startswith("_"))
+        _FIELDS[cls] = names
+    return names
+
+
+def _float(f: float) -> float | str:
+    return f if math.isfinite(f) else repr(f)
+
+
 def jsonable(obj: Any) -> Any:
     """A typed sample as JSON values: dataclasses as objects (fields in order), arrays as lists,
-    enums by value, non-finite floats as strings (JSON has none)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if not f.name.startswith("_")}
-    if isinstance(obj, np.ndarray):
-        return [jsonable(v) for v in obj.tolist()]
-    if isinstance(obj, (list, tuple)):
+    enums by value, non-finite floats as strings (JSON has none). On the writer's thread for
+    every message: the common types first (profiled: it was most of the writer's time)."""
+    t = type(obj)
+    if t in _ATOMS:
+        return obj
+    if t is float:
+        return obj if math.isfinite(obj) else repr(obj)
+    if t is np.ndarray:
+        if obj.dtype.kind == "f" and obj.ndim == 1:
+            return [v if math.isfinite(v) else repr(v) for v in obj.tolist()]
+        return jsonable(obj.tolist())
+    if t is tuple or t is list:
         return [jsonable(v) for v in obj]
-    if isinstance(obj, dict):
+    if t is dict:
         return {str(k): jsonable(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {name: jsonable(getattr(obj, name)) for name in _fields(t)}
     if isinstance(obj, enum.Enum):
         return obj.value
     if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else repr(f)
+        return _float(float(obj))
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, np.bool_):
         return bool(obj)
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
     return obj
 
 
