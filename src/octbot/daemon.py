@@ -413,7 +413,8 @@ class Daemon:
                        quiet=self.loop.wait_clear,
                        # a recording started mid-session cannot be re-run exactly (the
                        # controller's state at its first step is not in it): the re-run says so
-                       metadata={"loop_cycles_at_start": str(self.loop.stats.cycles)})
+                       metadata={"loop_cycles_at_start": str(self.loop.stats.cycles)},
+                       realtime=self.cfg.daemon.realtime and self.clock.thread_safe)
         self.recorder = rec
         path = rec.start()
         if path is None:

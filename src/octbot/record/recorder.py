@@ -202,7 +202,9 @@ class Recorder:
         opener: Callable[[Path], IO[bytes]] = open_file,
         quiet: Callable[[], None] = lambda: None,
         metadata: dict[str, str] | None = None,
+        realtime: bool = False,
     ) -> None:
+        self.realtime = realtime
         self.cfg = cfg
         self.extra_metadata = dict(metadata or {})
         self.state = state
@@ -243,7 +245,8 @@ class Recorder:
                     "clock_t0_s": repr(t0), "config_source": self.cfg.source,
                     "config": json.dumps(to_dict(self.cfg)), **self.extra_metadata}
             self.writer = RecordWriter(path, rc, Converter(self.cfg), meta, extra,
-                                       opener=self.opener, quiet=self.quiet)
+                                       opener=self.opener, quiet=self.quiet,
+                                       realtime=self.realtime)
             self._faults_seen = len(self.state.faults)
             self._seqs = {}
             self.writer.start([("/setup/config", t0, {"config": jsonable(to_dict(self.cfg)),

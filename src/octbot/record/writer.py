@@ -37,6 +37,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
+from octbot.clock import enter_realtime
 from octbot.config import RecordConfig
 from octbot.record.schema import PROFILE, SCHEMA_VERSION, TOPICS, Topic, encode, time_ns
 
@@ -45,6 +46,11 @@ log = logging.getLogger("octbot.record")
 # (topic, t_s, message): what `convert` makes of a queued sample
 Message = tuple[str, float, dict[str, Any]]
 Converter = Callable[[Any], Iterable[Message]]
+# With `daemon.realtime`, the writer's thread runs under SCHED_FIFO too, below the daemon's other
+# threads (40): it takes the GIL for every message it builds, and at the normal priority the OCT
+# engine's process preempted it while it held the GIL, which the loop's thread then waited for
+# (measured, 60 s: 199 missed cycles and a stale-feedback fault, against 17 without recording).
+RECORDER_PRIORITY = 30
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
 
@@ -91,8 +97,11 @@ class RecordWriter:
         extra_topics: Iterable[Topic] = (),
         opener: Callable[[Path], IO[bytes]] = open_file,
         quiet: Callable[[], None] = lambda: None,
+        realtime: bool = False,
     ) -> None:
         self.path = path
+        self.realtime = realtime
+        self.realtime_status = "off"
         self.cfg = cfg
         self.convert = convert
         self.metadata = metadata
@@ -219,6 +228,8 @@ class RecordWriter:
 
     def _run(self) -> None:
         period = self.cfg.flush_period_s
+        if self.realtime:
+            self.realtime_status = enter_realtime(RECORDER_PRIORITY)
         try:
             while not self._stop.is_set():
                 self._wake.wait(min(0.05, period / 4))
