@@ -329,3 +329,25 @@ def test_kill_9_keeps_all_but_the_last_second(tmp_path: Path) -> None:
     steps = rec.topic("/control/step")
     span = steps[-1].t_s - steps[0].t_s
     assert span >= n_s - 1.0, f"only {span:.2f} s of steps readable"
+
+
+def test_the_record_command_starts_and_stops_a_recording(tmp_path: Path) -> None:
+    cfg = config.replace(config.load(), record={"dir": str(tmp_path / "console")})
+
+    async def script(d: Any) -> Any:
+        d.command("record", "on")
+        path = d.recorder.path
+        d.journal_command("arm", None, "console 127.0.0.1 token=yes", None)
+        await until(d, 1.0)
+        d.command("record", "off")
+        with pytest.raises(ValueError, match="on' or 'off"):
+            d.command("record", "maybe")
+        return path, d.recorder
+
+    path, rec = run_daemon(cfg, script)
+    assert path.parent == tmp_path / "console"
+    wait_for(lambda: rec.writer.finished, 10.0, "the writer to close the file")
+    r = reader.read(path)
+    assert not r.truncated and len(r.topic("/control/step")) > 100
+    assert r.topic("/health/command")[0].message["name"] == "arm"
+    assert rerun(r).mismatches == 0

@@ -387,7 +387,7 @@ class Daemon:
                 if value == "on":
                     self.start_recording()
                 else:
-                    self.stop_recording()
+                    self.stop_recording(wait=False)  # the writer closes the file on its own
             case _:
                 raise ValueError(f"unknown command {name!r}")
 
@@ -430,7 +430,7 @@ class Daemon:
             print(f"recording to {path}", file=self.out, flush=True)
         return path
 
-    def stop_recording(self) -> None:
+    def stop_recording(self, wait: bool = True) -> None:
         rec = self.recorder
         if rec is None:
             return
@@ -441,7 +441,7 @@ class Daemon:
         if self._recorder_task is not None:
             self._recorder_task.cancel()
             self._recorder_task = None
-        rec.stop()
+        rec.stop(wait)
 
     def _oct_command(self, name: str, value: str | None) -> None:
         oct_ = self.rig.oct

@@ -261,14 +261,15 @@ class Recorder:
         log.info("recording to %s (schema v%d)", path, SCHEMA_VERSION)
         return path
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """End the recording; `wait`: until the file is closed (see RecordWriter.stop)."""
         w = self.writer
         if w is None:
             return
         if w.accepting:
             self._poll()  # the last samples, and the final counters
             self._health_message()
-        w.stop()
+        w.stop(wait)
         self._health()
 
     # ------------------------------------------------------------------------- the feeds

@@ -169,12 +169,14 @@ class RecordWriter:
         self._thread = threading.Thread(target=self._run, name="octbot-recorder", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """Write what is queued, the summary, fsync and close (from any thread but its own)."""
+    def stop(self, wait: bool = True, timeout_s: float = 10.0) -> None:
+        """Write what is queued, the summary, fsync and close (from any thread but its own);
+        `wait` False: the thread does it on its own (the console's Record toggle: the event
+        loop's thread must not wait for an fsync)."""
         self.accepting = False
         self._stop.set()
         self._wake.set()
-        if self._thread is not None:
+        if wait and self._thread is not None:
             self._thread.join(timeout_s)
 
     @property
