@@ -130,9 +130,9 @@ def test_every_message_type_round_trips(tmp_path: Path) -> None:
     assert r.topic("/control/safety")[0].message == {"t_s": 1.0, "what": "clamped x", "count": 1}
     assert r.topic("/control/planner")[0].message["planner_errors"] == 1
     assert r.config == config.to_dict(cfg)
-    from octbot.record.export import _decode
+    from octbot.record.export import decode_image
 
-    assert np.array_equal(_decode(r.topic("/camera/eye_camera_left/depth")[0].message), depth)
+    assert np.array_equal(decode_image(r.topic("/camera/eye_camera_left/depth")[0].message), depth)
     # the B-scans of the volume come back as one volume with its voxel sizes
     written = export_volumes(r, tmp_path / "vols")
     vol = np.load(written[0])

@@ -26,7 +26,7 @@ from octbot.record.reader import Recording
 from octbot.record.schema import image_bytes
 
 
-def _decode(message: dict[str, Any]) -> np.ndarray:
+def decode_image(message: dict[str, Any]) -> np.ndarray:
     buf = np.frombuffer(image_bytes(message), dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -49,13 +49,13 @@ def volumes(rec: Recording) -> list[dict[str, Any]]:
             if info["kind"] == "raster":
                 if info["index"] <= last_index or not runs:
                     runs.append({"bscans": {}, "first": info, "info": None, "mip": None})
-                runs[-1]["bscans"][int(info["index"])] = _decode(pending)
+                runs[-1]["bscans"][int(info["index"])] = decode_image(pending)
                 last_index = int(info["index"])
             pending = None
         elif m.topic == "/oct/volume_info":
             infos.append(m.message)
         elif m.topic == "/oct/mip":
-            mips.append((m.t_s, _decode(m.message)))
+            mips.append((m.t_s, decode_image(m.message)))
     for run in runs:
         t0 = float(run["first"]["t_s"])
         if infos:
