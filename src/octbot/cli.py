@@ -23,6 +23,7 @@ import math
 import signal
 import socket
 import sys
+import time
 import typing
 from pathlib import Path
 
@@ -156,7 +157,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"octbot replay: {n} messages of {args.file} rewritten whole into {args.recover}")
         return 0
     if not args.rerun:
-        raise ConfigError("replay in the console is not built yet: use --rerun (or --recover)")
+        return _replay_console(args)
     from octbot.experiments.rerun import rerun
 
     rec = reader.read(args.file)
@@ -167,6 +168,53 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.summary()))
     return 0 if (cfg is not None or result.mismatches == 0) else 1
+
+
+def _replay_console(args: argparse.Namespace) -> int:
+    """The console on a recording, until Ctrl-C (or `--duration`)."""
+    from octbot.record import reader
+    from octbot.ui import door
+    from octbot.ui.replay_console import ReplayConsole
+
+    if args.speed is not None and not (args.speed > 0):
+        raise ConfigError(f"--speed {args.speed:g}: must be > 0")
+    if args.start is not None and not (args.start >= 0):
+        raise ConfigError(f"--start {args.start:g}: must be ≥ 0 (seconds into the session)")
+    rec = reader.read(args.file)  # RecordingError (a ValueError): one line, exit 2
+    if not rec.messages:
+        raise ConfigError(f"{args.file}: the recording holds no messages")
+    if rec.truncated:
+        print(f"octbot replay: note: {args.file} was cut short (no summary: a crash?); "
+              "replaying what it holds", file=sys.stderr)
+    try:
+        cfg = config_mod.from_dict(rec.config, f"{args.file} (recorded config)")
+    except (ConfigError, ValueError) as exc:  # a config of another octbot: the built-in one
+        print(f"octbot replay: note: the recorded config does not load here ({_one_line(str(exc))})"
+              "; drawing with the built-in one", file=sys.stderr)
+        cfg = config_mod.load()
+    host = args.host or cfg.daemon.host
+    port = cfg.daemon.port if args.port is None else args.port
+    listener = door.bind(host, port)
+    try:
+        console = ReplayConsole(rec, cfg, host, port, speed=args.speed or 1.0,
+                                start_s=args.start or 0.0, listener=listener)
+    except door.DoorError as exc:
+        listener.close()
+        print(f"octbot: error: {exc}", file=sys.stderr)
+        return 1
+    span = console.source.span_s
+    print(f"octbot replay: {args.file} ({span:.1f} s, {len(rec.messages)} messages) "
+          f"in the console on {console.url}", flush=True)
+    try:
+        end = None if args.duration is None else time.monotonic() + args.duration
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)  # the console's threads do the work; this one waits for Ctrl-C
+    except KeyboardInterrupt:
+        pass
+    finally:
+        console.close()
+        listener.close()
+    return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -569,8 +617,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop once process PID is no longer the parent (for a spawned twin)")
     r.set_defaults(func=cmd_sim_robot)
 
-    rp = sub.add_parser("replay", help="a recorded session: re-run through the controller "
-                        "(--rerun), or its summary recovered (--recover)")
+    rp = sub.add_parser("replay", help="a recorded session in the console (timeline: play, pause, "
+                        "seek, speed), re-run through the controller (--rerun), or its summary "
+                        "recovered (--recover)")
     rp.add_argument("file", type=Path, help="an .mcap recording of `serve --record`")
     rp.add_argument("--rerun", action="store_true",
                     help="feed the recorded inputs through the controller and compare")
@@ -580,6 +629,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="re-run under this config (another controller) instead of the recorded")
     rp.add_argument("--recover", type=Path, metavar="OUT",
                     help="write what is readable of a truncated file into a complete one")
+    rp.add_argument("--host", help="console address (default: the recorded daemon.host)")
+    rp.add_argument("--port", type=int, help="console port (default: the recorded daemon.port)")
+    rp.add_argument("--speed", type=float, help="play at X × real time (default 1)")
+    rp.add_argument("--start", type=float, metavar="S", help="start S seconds into the session")
+    rp.add_argument("--duration", type=_seconds, metavar="S",
+                    help="serve for S seconds, then exit (default: until Ctrl-C)")
     rp.set_defaults(func=cmd_replay)
 
     x = sub.add_parser("export", help="a recording's OCT volumes as NumPy + JSON sidecars")

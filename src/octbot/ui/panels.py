@@ -48,11 +48,16 @@ def cross_slot(kind: str, index: int) -> str | None:
     return None
 
 
-def status_html(snap: Snapshot) -> str:
-    """The banner: state machine state and mode, coloured, plus armed / aligned / e-stop."""
+REPLAY_CSS = "#5e35b1"
+
+
+def status_html(snap: Snapshot, replay: bool = False) -> str:
+    """The banner: state machine state and mode, coloured, plus armed / aligned / e-stop; in a
+    replay, a REPLAY badge first (what shows is a recording, nothing can be commanded)."""
     c = snap.control
     state = c.state if c is not None else "waiting for robot"
-    parts = [
+    parts = [_badge("REPLAY", REPLAY_CSS, "octbot-replay", big=True)] if replay else []
+    parts += [
         _badge(state, STATE_CSS.get(state, "#444"), "octbot-state", big=True),
         _badge(f"mode {snap.mode}", MODE_CSS.get(snap.mode, "#444"), "octbot-mode"),
     ]
@@ -162,8 +167,12 @@ class Panels:
         gate: CommandGate,
         simulated: bool,
         who: Callable[[int], Caller],
+        timeline: Callable[[], None] | None = None,
     ) -> None:
+        """`timeline`: builds a replay's timeline controls (under the banner); given, this is
+        a replay console: every command is disabled and the banner says REPLAY."""
         self.server = server
+        self.replaying = timeline is not None
         self.cfg = cfg
         self.gate = gate
         self.who = who  # a viser client id -> who that client is (the door knows)
@@ -178,6 +187,8 @@ class Panels:
 
         # ---------------------------------------------------------------- status and controls
         self.status = gui.add_html(status_html_placeholder())
+        if timeline is not None:
+            timeline()
         self.buttons: dict[str, viser.GuiButtonHandle] = {}
         self.buttons["arm"] = gui.add_button("Align (arm)", color="green", icon=viser.Icon.TARGET)
         self.buttons["withdraw"] = gui.add_button(
@@ -206,8 +217,12 @@ class Panels:
         self.record = gui.add_checkbox(f"Record session (into {cfg.record.dir})",
                                        initial_value=False)
         self.record.on_update(self._toggle(self.record, "record"))
+        if self.replaying:  # shown as they were, never clickable: a recording takes no commands
+            for handle in (*self.buttons.values(), self.mode, self.acquire, self.live,
+                           self.record):
+                handle.disabled = True
         self.motion = self.speed = None
-        if simulated:
+        if simulated and not self.replaying:
             with gui.add_folder("Simulation (mannequin)"):
                 self.motion = gui.add_dropdown("Motion", MOTIONS, initial_value="stationary")
                 self.speed = gui.add_number(
@@ -305,15 +320,26 @@ class Panels:
             )
             self.volume_metrics = gui.add_markdown("")
         with imaging_panel.add_tab("Replay", viser.Icon.PLAYER_PLAY):
-            gui.add_markdown("Replay of recorded sessions comes with the recorder (not built yet).")
+            gui.add_markdown(
+                "Replaying a recording: its timeline is under the banner."
+                if self.replaying
+                else "A recorded session (`serve --record`) plays here with `octbot replay FILE`."
+            )
         imaging_panel.dock_left()
         imaging_panel.set_width(520)
 
-        self.history = PlotHistory(1.0 / cfg.control.period_s)
-        self.rates = RateMeter()
         self._status_text = ""
         self._health_text = ""
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the past (plots, rates, faults, when each part was last drawn): a replay that
+        seeks starts from the new time, which may be earlier than the last one drawn."""
+        self.history = PlotHistory(1.0 / self.cfg.control.period_s)
+        self.rates = RateMeter()
         self._faults: list[str] = []
+        if self.replaying:
+            self.faults.content = faults_html([])
         self._shown: dict[str, tuple[int, tuple[float, float]]] = {}
         self._last_plot_s = -math.inf
         self._last_health_s = -math.inf
@@ -363,7 +389,7 @@ class Panels:
     # ------------------------------------------------------------------------- updates
     def update(self, snap: Snapshot) -> None:
         """One worker-thread tick: cheap things every tick, plots at 10 Hz, health at 2 Hz."""
-        text = status_html(snap)
+        text = status_html(snap, self.replaying)
         if text != self._status_text:
             self.status.content = text
             self._status_text = text
@@ -382,7 +408,8 @@ class Panels:
         if snap.faults_new:
             self._faults.extend(snap.faults_new)
             self.faults.content = faults_html(self._faults)
-            for client in self.server.get_clients().values():
+            # a replay shows its faults in the list; a pop-up would say it is withdrawing now
+            for client in [] if self.replaying else self.server.get_clients().values():
                 for f in snap.faults_new:
                     client.add_notification("Fault — withdrawing", f, color="red")
         if snap.t_s - self._last_health_s >= 0.5:
