@@ -5,8 +5,10 @@ recording and says clearly what is wrong with a file it cannot replay."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,7 @@ from virtual_rig import run_daemon, until
 from waiting import wait_for
 
 SRC = Path(__file__).resolve().parents[1] / "src"
+OUT = Path(__file__).resolve().parents[1] / "test-output" / "ui"
 SECONDS = 3.0
 
 
@@ -204,3 +207,51 @@ def test_replay_serves_a_recording_and_refuses_bad_files_in_one_line(
     short = _octbot("replay", str(cut), "--port", "0", "--duration", "0.5")
     assert short.returncode == 0, short.stderr
     assert "was cut short" in short.stderr and "in the console on" in short.stdout
+
+
+def test_seeking_the_timeline_in_the_browser_moves_the_panels(rec: reader.Recording) -> None:
+    sync_api = pytest.importorskip("playwright.sync_api", reason="needs the 'playwright' package")
+    if shutil.which(bench.CHROMIUM) is None:
+        pytest.skip(f"needs Debian's chromium at {bench.CHROMIUM}")
+    console = ReplayConsole(rec, config.from_dict(rec.config), "127.0.0.1", bench.free_port(),
+                            start_s=1.0, autoplay=False)
+    OUT.mkdir(parents=True, exist_ok=True)
+    try:
+        with (sync_api.sync_playwright() as pw,
+              tempfile.TemporaryDirectory(prefix="octbot-replay-") as prof):
+            context = pw.chromium.launch_persistent_context(
+                prof, executable_path=bench.CHROMIUM, args=bench.CHROMIUM_ARGS, headless=True,
+                viewport={"width": 1400, "height": 900})
+            page = context.pages[0] if context.pages else context.new_page()
+            page.goto(console.url)
+            state = page.get_by_test_id("octbot-state")
+            state.wait_for(timeout=20_000)
+            page.get_by_test_id("octbot-replay").wait_for(timeout=10_000)
+
+            def shown() -> tuple[str, str, str]:
+                readout = page.get_by_test_id("octbot-replay-time").inner_text(timeout=5_000)
+                bscan = page.locator('img[src^="blob:"]').first.get_attribute("src") or ""
+                return state.first.inner_text(timeout=5_000), readout, bscan
+
+            wait_for(lambda: shown()[0] == "TrackEye", 10.0, "TrackEye at t = 1 s")
+            before = shown()
+            assert before[1].startswith("t = 1.00 s of 3.00 s")
+            # the commands are there, and disabled
+            assert page.get_by_role("button", name="Align (arm)").is_disabled()
+            page.screenshot(path=str(OUT / "replay-1s.png"))
+            # seek: type the time into the slider's number box, as an operator may
+            # (a Mantine slider is a div: its <label for=…> names it, but is no accessible label)
+            uuid = page.locator("label", has_text="Replay t (s)").first.get_attribute("for")
+            box = page.locator(f'[id="{uuid}"]').locator("xpath=..").locator(
+                "input.mantine-NumberInput-input")
+            box.fill("2.5")
+            wait_for(lambda: shown()[0] == "TrackPupil", 10.0, "TrackPupil after the seek")
+            after = shown()
+            assert after[1].startswith("t = 2.50 s of 3.00 s")
+            assert after[2] != before[2]  # another B-scan
+            page.screenshot(path=str(OUT / "replay-2.5s.png"))
+            box.fill("1")
+            wait_for(lambda: shown()[0] == "TrackEye", 10.0, "TrackEye after seeking back")
+            context.close()
+    finally:
+        console.close()
