@@ -14,9 +14,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from mcap.writer import Writer
 
 from octbot import config
 from octbot.record import reader
+from octbot.record.schema import SCHEMA_VERSION
 from octbot.state import BScanImage
 from octbot.ui import bench
 from octbot.ui.commands import Caller
@@ -200,6 +202,16 @@ def test_replay_serves_a_recording_and_refuses_bad_files_in_one_line(
     wrong = _octbot("replay", str(text))
     assert wrong.returncode == 2 and wrong.stderr.strip().splitlines() == [
         f"octbot: error: {text} is not an MCAP file"]
+
+    newer = tmp_path / "newer.mcap"
+    with open(newer, "wb") as f:
+        w = Writer(f)
+        w.start(profile="octbot")
+        w.add_metadata("octbot", {"schema_version": str(SCHEMA_VERSION + 1), "config": "{}"})
+        w.finish()
+    other = _octbot("replay", str(newer))
+    assert other.returncode == 2 and len(other.stderr.strip().splitlines()) == 1
+    assert "newer than this octbot's" in other.stderr
 
     cut = tmp_path / "cut.mcap"
     data = recording.read_bytes()

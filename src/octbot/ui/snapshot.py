@@ -4,8 +4,8 @@
 the worker thread may read them at leisure); it never copies an image nor walks a long history,
 so it costs tens of microseconds. Everything heavier happens in the console's worker thread.
 
-The seam for the replay view (not built yet): a recorded session would produce the same
-`Snapshot`s from its file, and the console would render them unchanged (with commands refused).
+The replay view (ui/replay.py) produces the same `Snapshot`s from a recorded session, and the
+console's panels render them unchanged (with commands disabled).
 """
 
 from __future__ import annotations
