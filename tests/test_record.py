@@ -351,3 +351,23 @@ def test_the_record_command_starts_and_stops_a_recording(tmp_path: Path) -> None
     assert not r.truncated and len(r.topic("/control/step")) > 100
     assert r.topic("/health/command")[0].message["name"] == "arm"
     assert rerun(r).mismatches == 0
+
+
+def test_every_robot_feedback_sample_is_recorded_through_a_stalled_loop(tmp_path: Path) -> None:
+    """1,439 samples (4 s of EGM at 250 Hz, more than 10 times the slot's 0.5 s history) put while
+    the recorder's poll never runs — an event loop stalled for the whole run — all reach the
+    file, in order, after the one current when the recording started."""
+    cfg = config.load()
+    st = _filled_state()
+    rec = Recorder(cfg, st, FixedClock(), tmp_path)
+    path = rec.start()
+    assert path is not None
+    n = 1439
+    assert n > 10 * (st.robot.history.maxlen or 0)
+    for i in range(n):
+        t = 2.0 + i * 0.004
+        st.robot.put(RobotFeedback(t, vec(400.0 + i * 1e-3, 0.0, 0.0), vec(0.0, 0.0, 0.0)), t)
+    rec.stop()
+    seqs = [m.message["seq"] for m in reader.read(path).topic("/robot/feedback")]
+    assert seqs == list(range(1, n + 2))
+    assert st.robot._on_put is None  # after the recording, the slot calls nobody

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
@@ -145,6 +146,9 @@ class Slot(Generic[S]):
         self.latest: Stamped[S] | None = None
         self.history: deque[Stamped[S]] = deque(maxlen=history)  # maxlen 0: keeps nothing
         self._lock = threading.Lock()
+        # called with every sample as it is put (the recorder: a reader that polls the short
+        # history loses samples whenever the event loop stalls longer than the history lasts)
+        self._on_put: Callable[[Stamped[S]], None] | None = None
 
     def put(self, sample: S, t_received_s: float) -> Stamped[S]:
         with self._lock:
@@ -152,7 +156,17 @@ class Slot(Generic[S]):
             stamped = Stamped(self.seq, t_received_s, sample)
             self.history.append(stamped)
             self.latest = stamped
+            if self._on_put is not None:  # under the lock: in the order put (a deque append)
+                self._on_put(stamped)
             return stamped
+
+    def subscribe(self, hook: Callable[[Stamped[S]], None] | None) -> Stamped[S] | None:
+        """Call `hook` (cheap, thread-safe: it runs on the putting thread, under the slot's lock)
+        with every sample put from now on; None unsubscribes. Returns the latest sample, read
+        in the same step, so a subscriber misses none and sees none twice."""
+        with self._lock:
+            self._on_put = hook
+            return self.latest
 
     def get(self) -> S | None:
         latest = self.latest

@@ -8,8 +8,9 @@ Where each group comes from:
   inputs exactly as the loop saw them, and a re-run is exact (experiments/rerun.py). Mode
   transitions, planner fallbacks and the aiming commands are derived from the steps on the
   writer's thread; safety interventions are read from the supervisor's list;
-- robot feedback (every sample, from the slot's history), galvo and stage read-backs, tracker
-  estimates: SharedState, read every `record.poll_period_s` on the event loop's thread;
+- robot feedback: every sample, handed over as it is put (`Slot.subscribe`), never lost to a
+  stalled event loop; galvo and stage read-backs, tracker estimates: SharedState, read every
+  `record.poll_period_s` on the event loop's thread;
 - health: the devices' counters every `record.health_period_s`, each new fault, every operator
   command with who sent it (`command()`), and the recorder's own counters (its drops included);
 - set-up: the config as loaded, first in the file (and as the `octbot` metadata record);
@@ -251,6 +252,10 @@ class Recorder:
             self._seqs = {}
             self.writer.start([("/setup/config", t0, {"config": jsonable(to_dict(self.cfg)),
                                                       "source": self.cfg.source})])
+            # every feedback sample as it is put (see `_robot_put`), the current one first
+            latest = self.state.robot.subscribe(self._robot_put)
+            if latest is not None:
+                self.writer.control(("robot", latest))
         except OSError as exc:
             self.error = f"cannot record into {self.folder}: {exc.strerror or exc}"
             log.error("%s; the session goes on unrecorded", self.error)
@@ -266,6 +271,7 @@ class Recorder:
         w = self.writer
         if w is None:
             return
+        self.state.robot.subscribe(None)
         if w.accepting:
             self._poll()  # the last samples, and the final counters
             self._health_message()
@@ -306,6 +312,14 @@ class Recorder:
         topic = f"/camera/{camera}/{what}"
         w.image(topic, ("frame", topic, camera, self.cameras[key], t_s, img))
 
+    def _robot_put(self, stamped: Stamped[Any]) -> None:
+        """(The thread that puts the feedback, under its slot's lock) every EGM sample, queued
+        as it arrives: polling the slot's 0.5 s history lost samples whenever the event loop
+        stalled longer (1,099 of 1,439 recorded in one 4 s run)."""
+        w = self.writer
+        if w is not None and w.accepting:
+            w.control(("robot", stamped))
+
     def _message(self, topic: str, t_s: float, body: dict[str, Any]) -> None:
         w = self.writer
         if w is not None and w.accepting:
@@ -341,8 +355,6 @@ class Recorder:
         if w is None or not w.accepting:
             return
         st = self.state
-        for s in self._new("robot", st.robot):
-            w.control(("robot", s))
         for name, topic in (("eye_left", "/tracking/eye_left"),
                             ("eye_right", "/tracking/eye_right"),
                             ("pupil", "/tracking/pupil"), ("galvo", "/aiming/galvo"),
