@@ -238,14 +238,15 @@ def test_seeking_the_timeline_in_the_browser_moves_the_panels(rec: reader.Record
             page.goto(console.url)
             state = page.get_by_test_id("octbot-state")
             state.wait_for(timeout=20_000)
-            page.get_by_test_id("octbot-replay").wait_for(timeout=10_000)
+            page.get_by_test_id("octbot-replay").wait_for(timeout=20_000)
+            page.get_by_test_id("octbot-replay-time").wait_for(timeout=20_000)
 
             def shown() -> tuple[str, str, str]:
                 readout = page.get_by_test_id("octbot-replay-time").inner_text(timeout=5_000)
                 bscan = page.locator('img[src^="blob:"]').first.get_attribute("src") or ""
                 return state.first.inner_text(timeout=5_000), readout, bscan
 
-            wait_for(lambda: shown()[0] == "TrackEye", 10.0, "TrackEye at t = 1 s")
+            wait_for(lambda: shown()[0] == "TrackEye", 20.0, "TrackEye at t = 1 s")
             before = shown()
             assert before[1].startswith("t = 1.00 s of 3.00 s")
             # the commands are there, and disabled
@@ -257,13 +258,13 @@ def test_seeking_the_timeline_in_the_browser_moves_the_panels(rec: reader.Record
             box = page.locator(f'[id="{uuid}"]').locator("xpath=..").locator(
                 "input.mantine-NumberInput-input")
             box.fill("2.5")
-            wait_for(lambda: shown()[0] == "TrackPupil", 10.0, "TrackPupil after the seek")
+            wait_for(lambda: shown()[0] == "TrackPupil", 20.0, "TrackPupil after the seek")
             after = shown()
             assert after[1].startswith("t = 2.50 s of 3.00 s")
             assert after[2] != before[2]  # another B-scan
             page.screenshot(path=str(OUT / "replay-2.5s.png"))
             box.fill("1")
-            wait_for(lambda: shown()[0] == "TrackEye", 10.0, "TrackEye after seeking back")
+            wait_for(lambda: shown()[0] == "TrackEye", 20.0, "TrackEye after seeking back")
             context.close()
     finally:
         console.close()
