@@ -175,6 +175,34 @@ def test_the_replay_console_renders_the_live_panels_and_refuses_commands(
         console.close()
 
 
+def test_the_replay_console_plays_at_its_speed_in_virtual_time(rec: reader.Recording) -> None:
+    wall = [100.0]  # the console's wall clock, moved by the test only
+    console = ReplayConsole(rec, config.from_dict(rec.config), "127.0.0.1", bench.free_port(),
+                            speed=2.0, start_s=0.5, autoplay=False, wall=lambda: wall[0])
+    t0 = console.source.t0_s
+    try:
+        wait_for(lambda: console.rendered_t_s == t0 + 0.5, 10.0, "the start drawn")
+        wall[0] += 1.0  # paused: nothing moves
+        console.toggle_play()
+        wait_for(lambda: console.player.playing, 5.0, "playing")
+        assert console.play_button.label == "Pause"
+        wall[0] += 0.25
+        wait_for(lambda: console.rendered_t_s == pytest.approx(t0 + 1.0), 10.0, "0.25 s at 2×")
+        assert "TrackEye" in console.panels._status_text
+        console.set_speed(0.5)
+        wall[0] += 1.0
+        wait_for(lambda: console.rendered_t_s == pytest.approx(t0 + 1.5), 10.0, "1 s at 0.5×")
+        assert "TrackPupil" in console.panels._status_text  # aligned at ≈ 1.38 s
+        assert "t = 1.50 s of 3.00 s · 0.5× · playing" in console.readout.content
+        wall[0] += 10.0  # past the end: it stops there
+        wait_for(lambda: not console.player.playing, 10.0, "the end to pause it")
+        wait_for(lambda: console.rendered_t_s == console.source.t1_s, 10.0, "the end drawn")
+        assert "TrackPupil" in console.panels._status_text
+        wait_for(lambda: console.play_button.label == "Play", 5.0, "the button to say Play")
+    finally:
+        console.close()
+
+
 def test_status_banner_says_replay_only_in_a_replay(rec: reader.Recording) -> None:
     snap = ReplaySource(rec).snapshot(1.0)
     assert "REPLAY" in status_html(snap, replay=True)

@@ -140,6 +140,10 @@ class ReplayConsole:
             self._lock.notify()
 
     def _on_play(self, event: Any) -> None:
+        self.toggle_play()
+
+    def toggle_play(self) -> None:
+        """Play / Pause (the button)."""
         with self._lock:
             if self.player.playing:
                 self.player.pause()
@@ -152,8 +156,12 @@ class ReplayConsole:
     def _on_speed(self, event: Any) -> None:
         if event.client is None:
             return
+        self.set_speed(float(str(self.speed_menu.value).rstrip("×")))
+
+    def set_speed(self, speed: float) -> None:
+        """The speed menu: from now on, `speed` × real time."""
         with self._lock:
-            self.player.set_speed(float(str(self.speed_menu.value).rstrip("×")), self._wall())
+            self.player.set_speed(speed, self._wall())
             self._lock.notify()
 
     def _sync_play_label(self) -> None:
