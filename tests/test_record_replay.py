@@ -270,12 +270,31 @@ def test_seeking_the_timeline_in_the_browser_moves_the_panels(rec: reader.Record
             page.get_by_test_id("octbot-replay-time").wait_for(timeout=20_000)
 
             def shown() -> tuple[str, str, str]:
-                readout = page.get_by_test_id("octbot-replay-time").inner_text(timeout=5_000)
-                bscan = page.locator('img[src^="blob:"]').first.get_attribute("src") or ""
-                return state.first.inner_text(timeout=5_000), readout, bscan
+                """The state badge, the timeline's readout, the live B-scan's src ("" for one
+                not found in time: on a loaded 2-core machine the page's renderer, drawing the
+                3D scene in software, stalled for over 5 s once while the banner was replaced)."""
+                try:
+                    return (
+                        state.first.inner_text(timeout=5_000),
+                        page.get_by_test_id("octbot-replay-time").inner_text(timeout=5_000),
+                        page.locator('img[src^="blob:"]').first.get_attribute(
+                            "src", timeout=5_000) or "",
+                    )
+                except sync_api.TimeoutError:
+                    return "", "", ""
 
-            wait_for(lambda: shown()[0] == "TrackEye", 20.0, "TrackEye at t = 1 s")
-            before = shown()
+            def settle(state_text: str, what: str) -> tuple[str, str, str]:
+                """What the page shows once its state badge reads `state_text`."""
+                seen: list[tuple[str, str, str]] = []
+
+                def done() -> bool:
+                    seen[:] = [shown()]
+                    return all(seen[0]) and seen[0][0] == state_text
+
+                wait_for(done, 45.0, what)
+                return seen[0]
+
+            before = settle("TrackEye", "TrackEye at t = 1 s")
             assert before[1].startswith("t = 1.00 s of 3.00 s")
             # the commands are there, and disabled
             assert page.get_by_role("button", name="Align (arm)").is_disabled()
@@ -286,13 +305,13 @@ def test_seeking_the_timeline_in_the_browser_moves_the_panels(rec: reader.Record
             box = page.locator(f'[id="{uuid}"]').locator("xpath=..").locator(
                 "input.mantine-NumberInput-input")
             box.fill("2.5")
-            wait_for(lambda: shown()[0] == "TrackPupil", 20.0, "TrackPupil after the seek")
-            after = shown()
+            after = settle("TrackPupil", "TrackPupil after the seek")
             assert after[1].startswith("t = 2.50 s of 3.00 s")
             assert after[2] != before[2]  # another B-scan
             page.screenshot(path=str(OUT / "replay-2.5s.png"))
             box.fill("1")
-            wait_for(lambda: shown()[0] == "TrackEye", 20.0, "TrackEye after seeking back")
+            back = settle("TrackEye", "TrackEye after seeking back")
+            assert back[1].startswith("t = 1.00 s of 3.00 s")
             context.close()
     finally:
         console.close()
