@@ -371,3 +371,22 @@ def test_every_robot_feedback_sample_is_recorded_through_a_stalled_loop(tmp_path
     seqs = [m.message["seq"] for m in reader.read(path).topic("/robot/feedback")]
     assert seqs == list(range(1, n + 2))
     assert st.robot._on_put is None  # after the recording, the slot calls nobody
+
+
+def test_an_image_message_spliced_is_the_json_of_its_fields() -> None:
+    """`schema.encode` splices an image's base64 in rather than passing it through json.dumps
+    (the GIL): the bytes must read back as the plain JSON encoding would have them, for data of
+    every length around the slice boundary."""
+    import base64
+    import json
+
+    from octbot.record import schema
+
+    for n in (0, 1, 2, 3, schema.B64_SLICE - 1, schema.B64_SLICE, schema.B64_SLICE + 1,
+              3 * schema.B64_SLICE + 2):
+        data = bytes(np.random.default_rng(n).integers(0, 256, n, dtype=np.uint8))
+        msg = schema.compressed_image(1.25, "eye_camera_left/depth", "png", data)
+        plain = {"timestamp": schema.stamp(1.25), "frame_id": "eye_camera_left/depth",
+                 "data": base64.b64encode(data).decode("ascii"), "format": "png"}
+        assert json.loads(schema.encode(msg)) == plain, n
+        assert schema.image_bytes(json.loads(schema.encode(msg))) == data
