@@ -26,12 +26,15 @@ Vec3 = tuple[float, float, float]
 # The paper's three modes (§III: "eye", "pupil", "pupil+aiming", exactly as it defines them: in
 # pupil+aiming the error p_n is fed forward as it is) and one of our own, under its own name:
 # "pupil+aiming+compensated" feeds forward p_n as expected when the galvos apply it
-# (control/aiming.py). No setting changes what the paper's three do (SPEC §2).
-Mode = Literal["eye", "pupil", "pupil+aiming", "pupil+aiming+compensated"]
+# (control/aiming.py); and "predictive" (issue 14): a Kalman estimate of the eye, latency
+# compensation of the robot and the aiming chain on it, and the eye's velocity fed forward
+# (control/estimator.py, control/predictor.py). No setting changes what the paper's three do (SPEC §2).
+Mode = Literal["eye", "pupil", "pupil+aiming", "pupil+aiming+compensated", "predictive"]
 MODES: tuple[str, ...] = get_args(Mode)
 PAPER_MODES: tuple[str, ...] = ("eye", "pupil", "pupil+aiming")
 AIMING_MODES: tuple[str, ...] = ("pupil+aiming", "pupil+aiming+compensated")
 COMPENSATED_MODE = "pupil+aiming+compensated"
+PREDICTIVE_MODE = "predictive"
 
 
 class ConfigError(ValueError):
@@ -104,6 +107,27 @@ class ControlConfig:
     # difference `compensation_diff_frames` frames apart (≥ 1 frame; 1 s would be no prediction)
     compensation_window_s: float = _f(gt=0, le=1)
     compensation_diff_frames: int = _f(ge=1, le=100)
+    # mode predictive only (control/estimator.py, control/predictor.py); the other modes never
+    # read these. The Kalman filter's white-jerk spectral density (mm²/s⁵; 0 would be a rigid
+    # constant acceleration for ever)
+    predictive_jerk_psd_mm2_s5: float = _f(gt=0, le=1e12)
+    # the trackers' measurement noise (1σ, per robot-frame axis x, y, z), µm
+    predictive_pupil_noise_um: Vec3 = field(metadata=bounds(gt=0, le=10_000))
+    predictive_eye_noise_um: Vec3 = field(metadata=bounds(gt=0, le=10_000))
+    # how much older the pupil tracker's depth (its offset camera's frame) is than its lateral
+    # position (the inline frame's)
+    predictive_pupil_depth_age_ms: float = _f(ge=0, le=100)
+    # measurements kept for late ones to be fused by their timestamps (≤ 1 s: a frame older than
+    # that describes another eye position)
+    predictive_history_s: float = _f(gt=0, le=1)
+    # the longest extrapolation past the newest measurement
+    predictive_max_horizon_s: float = _f(ge=0, le=1)
+    # the robot's chain as the controller models it: its 5 % onset lag and its servo's lag
+    predictive_robot_lag_ms: float = _f(ge=0, le=500)
+    predictive_robot_tau_ms: float = _f(ge=0, le=200)
+    # from the write to the offset / the stage's position being in effect
+    predictive_galvo_lead_ms: float = _f(ge=0, le=100)
+    predictive_stage_lead_ms: float = _f(ge=0, le=200)
     aligned_tolerance_mm: float = _f(gt=0)
     aligned_axial_tolerance_mm: float = _f(gt=0)
     aligned_hold_s: float = _f(ge=0)

@@ -7,7 +7,10 @@ Every cycle (4 ms) it
 3. computes the setpoint by the state's law — recovery pose, eq. (1) or eq. (2) — and, in mode
    pupil+aiming, the aiming offsets for the galvos and the reference arm: p_n as it is (the
    paper's feed-forward); in our own mode pupil+aiming+compensated, p_n as expected when the
-   galvos apply it (control/aiming.py);
+   galvos apply it (control/aiming.py); in our own mode predictive (issue 14), the eye's Kalman
+   estimate (control/estimator.py) in place of the moving average and of the raw p_n, predicted
+   over each actuator's latency, against the scanner as the commands in flight will have moved it
+   (control/predictor.py);
 4. plans the cycle's robot command on a Ruckig trajectory to the setpoint (clamped beforehand into
    the workspace and the stand-off, so that the planned path respects them too).
 The safety supervisor then checks the command, and `accept()` takes back what actually left.
@@ -32,10 +35,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from octbot.config import AIMING_MODES, COMPENSATED_MODE, Config
+from octbot.config import AIMING_MODES, COMPENSATED_MODE, PREDICTIVE_MODE, Config
 from octbot.control.aiming import AimingCompensator
+from octbot.control.estimator import EyeEstimator, Measurement
 from octbot.control.faults import FaultMonitor
 from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
+from octbot.control.predictor import ScannerPredictor
 from octbot.control.safety import Command, SafetySupervisor
 from octbot.control.state_machine import TrackingState, next_state
 from octbot.control.trajectory import TrajectoryGenerator
@@ -72,6 +77,11 @@ class ControlOutput:
     hold: str | None = None  # why the scanner holds its approach this cycle (None: it does not)
 
 
+# a measurement's variance on an axis it does not measure (mm²: (1 m)², no weight at all)
+UNMEASURED_VAR = 1e6
+LATERAL = np.array([0.0, 1.0, 1.0])
+
+
 def _finite(v: Vec | None) -> bool:
     # element-wise math.isfinite: a tenth of np.all(np.isfinite(v))'s cost on a 3-vector
     return v is not None and v.shape == (3,) and all(map(math.isfinite, v.tolist()))
@@ -102,6 +112,23 @@ class Controller:
         self._recovery = np.array(c.recovery_mm)
         self._aligned_since: float | None = None
         self.aiming = AimingCompensator(c.compensation_window_s, c.compensation_diff_frames)
+        # mode predictive (control/estimator.py, control/predictor.py)
+        self.estimator = EyeEstimator(
+            np.array(c.predictive_jerk_psd_mm2_s5), c.predictive_history_s,
+            c.predictive_max_horizon_s,
+        )
+        self.scanner = ScannerPredictor(
+            c.predictive_robot_lag_ms * 1e-3, c.predictive_robot_tau_ms * 1e-3, c.period_s
+        )
+        # the robot follows a setpoint after its whole chain: transport, the cycle's ramp, the
+        # servo's lag (the mean delay of the model), so the eye is predicted that far ahead
+        self._robot_lead_s = self.scanner.dead_s + c.period_s + c.predictive_robot_tau_ms * 1e-3
+        self._pupil_var = (np.array(c.predictive_pupil_noise_um) * 1e-3) ** 2
+        self._eye_var = (np.array(c.predictive_eye_noise_um) * 1e-3) ** 2
+        self._pupil_fed_seq: int | None = None
+        self._pupil_fed_t: float | None = None
+        self._pupil_depth: float | None = None
+        self._robot_velocity = np.zeros(3)  # the eye velocity fed to the robot, low-passed
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None, float | None]:
@@ -124,6 +151,8 @@ class Controller:
                 target_ok = _finite(target)
                 if target_ok:
                     self.average.push(np.asarray(target))
+                    if inp.mode == PREDICTIVE_MODE:
+                        self.estimator.add(Measurement(est.t_s, np.asarray(target), self._eye_var))
                 xs = [float(e[0]) for e in (target, other) if e is not None and _finite(e)]
                 tx = float(target[0]) if target_ok else None  # type: ignore[index]
                 self._judged[cam] = (est.t_s, target_ok, min(xs) if xs else None, tx)
@@ -170,6 +199,7 @@ class Controller:
         fault = inp.fault or latched or self._crosscheck_fault or self._planner_fault
         if robot_ok:
             self.aiming.add_robot(robot.t_s, robot.position_mm)  # type: ignore[union-attr]
+            self.scanner.feedback(robot.t_s, robot.position_mm)  # type: ignore[union-attr]
 
         eye_found, nearest_x, target_cam_x = self._take_eye_samples(inp)
         p = self._pupil_error(inp)
@@ -190,6 +220,10 @@ class Controller:
         )
         if self.state is TrackingState.RECOVERY and not eye_found:
             self.average.clear()  # stale samples must not steer the next approach
+            self._reset_estimate()
+        predictive = inp.mode == PREDICTIVE_MODE
+        if predictive and pupil_near and robot_ok:
+            self._take_pupil(inp, p, robot)  # type: ignore[arg-type]
 
         galvo = (0.0, 0.0)
         stage = c.stage_neutral_mm
@@ -208,11 +242,15 @@ class Controller:
                 mean = self.average.mean()
                 assert mean is not None  # eye found implies at least one sample
                 setpoint = eye_setpoint(mean, self._standoff)
+                if predictive:
+                    setpoint = self._robot_setpoint(inp.t_s, setpoint)
                 if r_actual is not None:
                     error = setpoint - r_actual
             case TrackingState.TRACK_PUPIL:
                 assert p is not None and r_actual is not None
                 setpoint = pupil_setpoint(r_actual, p, c.kp)
+                if predictive:
+                    setpoint = self._robot_setpoint(inp.t_s, setpoint)
                 error = p
                 hold = self._crosscheck(inp.t_s, apex_x, target_cam_x)
                 if hold is not None:
@@ -234,6 +272,8 @@ class Controller:
                             c.compensation_lead_ms * 1e-3,
                         )
                     galvo, stage = aiming(aim, c.stage_neutral_mm)
+                elif predictive:
+                    galvo, stage = aiming(self._predicted_aim(inp.t_s, p), c.stage_neutral_mm)
 
         if self.state is not TrackingState.TRACK_PUPIL:
             self._disagree_since = None
@@ -252,6 +292,90 @@ class Controller:
             eye_x_mm=nearest_x,
             hold=hold,
         )
+
+    # ---------------------------------------------------------------------- mode predictive
+    def _reset_estimate(self) -> None:
+        self.estimator.reset()
+        self._pupil_fed_seq = None
+        self._pupil_fed_t = None
+        self._pupil_depth = None
+        self._robot_velocity = np.zeros(3)
+
+    def _take_pupil(self, inp: ControlInput, p: Vec, robot: RobotFeedback) -> None:
+        """A new pupil frame into the estimate: the apex in the robot frame, from the scanner where
+        it was when the frame was taken."""
+        assert inp.pupil is not None
+        seq, est = inp.pupil
+        if seq == self._pupil_fed_seq:
+            return
+        self._pupil_fed_seq = seq
+        t_c = est.t_s
+        scanner = self._scanner_at(t_c, robot)
+        if scanner is None:
+            return
+        # after a gap the pupil re-acquires where the eye cameras' biased estimate may not be
+        gap = self._pupil_fed_t is None or t_c - self._pupil_fed_t > (
+            self.cfg.control.pupil_lost_after_s
+        )
+        apex = scanner + self._standoff + p
+        # the depth is the offset camera's, from an older frame, and held until its next one
+        # (140 of the 230 fps): laterally the inline frame at t_c; axially a new depth only, at
+        # the offset frame's own time. A held depth fused again as new would read as motion.
+        lateral_var = self._pupil_var.copy()
+        lateral_var[0] = UNMEASURED_VAR
+        if self.estimator.add(Measurement(t_c, apex, lateral_var, reset_position=gap)):
+            self._pupil_fed_t = t_c if self._pupil_fed_t is None else max(self._pupil_fed_t, t_c)
+        if gap or p[0] != self._pupil_depth:
+            self._pupil_depth = float(p[0])
+            axial_var = np.full(3, UNMEASURED_VAR)
+            axial_var[0] = self._pupil_var[0]
+            t_depth = t_c - self.cfg.control.predictive_pupil_depth_age_ms * 1e-3
+            # the scanner where it was then: a moving robot would otherwise read as eye motion,
+            # which the robot, following the estimate, would then chase
+            at_depth = self._scanner_at(t_depth, robot)
+            if at_depth is not None:
+                depth_apex = at_depth + self._standoff + p
+                self.estimator.add(Measurement(t_depth, depth_apex, axial_var))
+
+    def _scanner_at(self, t_s: float, robot: RobotFeedback) -> Vec | None:
+        """The scanner at a frame's capture: its feedback interpolated, or for a frame newer than
+        the feedback, the predictor's."""
+        return self.aiming.robot_at(t_s) if t_s <= robot.t_s else self.scanner.predict(t_s)
+
+    def _robot_setpoint(self, t_s: float, fallback: Vec) -> Vec:
+        """The eye where it will be when a setpoint sent now has acted (the robot's chain, as the
+        predictor models it), less the stand-off. The velocity fed forward is low-passed over that
+        same lead: the robot cannot follow faster motion (the galvos do), and a 60 ms lead on a
+        20 Hz velocity would shake it against its own limits."""
+        pred = self.estimator.predict(t_s, order=1)
+        if pred is None:
+            return fallback
+        pos, vel = pred
+        # lateral only: along x, toward the patient, the scanner follows the estimate's position
+        # and advances on no prediction; the reference arm takes the axial motion meanwhile
+        vel = vel * LATERAL
+        c = self.cfg.control
+        a = c.period_s / (self._robot_lead_s + c.period_s)
+        self._robot_velocity = self._robot_velocity + a * (vel - self._robot_velocity)
+        return pos + self._robot_velocity * self._robot_lead_s - self._standoff
+
+    def _predicted_aim(self, t_s: float, p: Vec) -> Vec:
+        """The apex relative to the focal point when the galvo offset (y, z) and the stage (x)
+        written now are in effect: the eye's estimate there against the scanner's prediction
+        there. p (as measured) where either is unavailable."""
+        c = self.cfg.control
+        out = p.copy()
+        leads = ((c.predictive_galvo_lead_ms, (1, 2)), (c.predictive_stage_lead_ms, (0,)))
+        for lead_ms, axes in leads:
+            t = t_s + lead_ms * 1e-3
+            eye = self.estimator.predict(t, order=2)
+            scanner = self.scanner.predict(t)
+            if eye is None or scanner is None:
+                continue
+            aim = eye[0] - self._standoff - scanner
+            for i in axes:
+                out[i] = aim[i]
+        return out
 
     def _crosscheck(self, t_s: float, apex_x: float, camera_x: float | None) -> str | None:
         """The pupil cameras' apex against the eye cameras' cornea (both along x, robot frame): a
@@ -313,7 +437,14 @@ class Controller:
         safe = self.supervisor.check(inp.t_s, out.command, out.eye_x_mm)
         self.trajectory.accept(safe.robot_mm, out.command.robot_mm)
         self.faults.note_command(safe.robot_mm)
+        self._sent(inp.t_s, safe.robot_mm)
         return dataclasses.replace(out, command=safe)
+
+    def _sent(self, t_s: float, robot_mm: Vec) -> None:
+        """The command that left, into the scanner's model (it predicts from what was sent)."""
+        if not self.scanner.started:
+            self.scanner.reset(t_s, robot_mm)
+        self.scanner.sent(t_s, robot_mm)
 
     def hold(self, t_s: float, fault: str, mode: str) -> ControlOutput | None:
         """The cycle's output when `step` itself failed: the last safe command, held (galvos
@@ -325,10 +456,12 @@ class Controller:
         # what the failed step may have left half-updated is not to steer the next approach
         self.average.clear()
         self.aiming.reset_eye()
+        self._reset_estimate()
         held = self.trajectory.hold()
         cmd = self.supervisor.check(t_s, Command(held, (0.0, 0.0), c.stage_neutral_mm), None)
         self.trajectory.accept(cmd.robot_mm, cmd.robot_mm)
         self.faults.note_command(cmd.robot_mm)
+        self._sent(t_s, cmd.robot_mm)
         return ControlOutput(
             command=cmd,
             state=self.state,

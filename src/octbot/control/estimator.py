@@ -1,0 +1,200 @@
+"""The eye's state estimate for mode `predictive` (our own, not the paper's): a Kalman filter.
+
+Pure and synchronous: no clock, no I/O. The controller feeds it the trackers' measurements of the
+corneal apex in the robot frame, each with the time its frame was taken (not when it arrived), and
+asks for the apex at any later time.
+
+Motion model: per axis, a constant acceleration driven by white jerk of spectral density q
+(mm²/s⁵), the axes independent. Why acceleration and not only velocity: the aiming chain has to
+predict ≈10 ms past the newest frame; a constant-velocity prediction of a sine lags it by a phase
+that grows as (ωL)², a constant-acceleration one as (ωL)³, and the eye's own motions (a stage
+step's 0.3 g ramps, physiologic tremor) do accelerate over that horizon.
+
+Timestamps, not arrival order: the pupil tracker's frames arrive ≈5 ms after they were taken, the
+eye cameras' ≈75 ms after, so every eye-camera measurement is older than the pupil samples fused
+before it. Each fused measurement keeps its posterior; a late one is inserted where its timestamp
+puts it and the measurements after it are fused again from the posterior before it. One older than
+the kept history (`history_s`) is dropped and counted.
+
+A tracker that drops out leaves the estimate predicting from its last measurements; `predict`
+extrapolates at most `max_horizon_s` past the newest one (beyond it, the position extrapolated so
+far is held), so a lost eye does not drift away on its last velocity. Whether the eye or the pupil
+is lost is the state machine's judgement from the measurements' ages (controller.py), not this
+module's.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from octbot.state import Vec
+
+Arr = NDArray[np.float64]
+
+
+def transition(h_s: float) -> Arr:
+    """State transition over h for the state (position, velocity, acceleration)."""
+    return np.array([[1.0, h_s, 0.5 * h_s * h_s], [0.0, 1.0, h_s], [0.0, 0.0, 1.0]])
+
+
+def process_noise(h_s: float, q: float) -> Arr:
+    """Discretized white-jerk noise over h (the exact integral for the constant-acceleration
+    model)."""
+    h2, h3, h4, h5 = h_s**2, h_s**3, h_s**4, h_s**5
+    return q * np.array(
+        [
+            [h5 / 20.0, h4 / 8.0, h3 / 6.0],
+            [h4 / 8.0, h3 / 3.0, h2 / 2.0],
+            [h3 / 6.0, h2 / 2.0, h_s],
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class Measurement:
+    t_s: float
+    z_mm: Vec  # apex, robot frame
+    var_mm2: Vec  # per-axis measurement variance
+    reset_position: bool = False  # a tracker re-acquired: take its position, keep the velocity
+
+
+@dataclass
+class _Posterior:
+    t_s: float
+    x: Arr  # (3 axes, 3 states)
+    p: Arr  # (3 axes, 3, 3)
+
+
+class EyeEstimator:
+    """Kalman filter of the apex (robot frame), measurements fused by their timestamps."""
+
+    def __init__(
+        self,
+        jerk_psd_mm2_s5: float,
+        history_s: float,
+        max_horizon_s: float,
+        initial_velocity_sd_mm_s: float = 100.0,
+        initial_accel_sd_mm_s2: float = 3000.0,
+    ) -> None:
+        self.q = jerk_psd_mm2_s5
+        self.history_s = history_s
+        self.max_horizon_s = max_horizon_s
+        self._v0 = initial_velocity_sd_mm_s**2
+        self._a0 = initial_accel_sd_mm_s2**2
+        self._meas: list[Measurement] = []
+        self._post: list[_Posterior] = []  # posterior after each of _meas
+        self._base: _Posterior | None = None  # the state before the oldest kept measurement
+        self.dropped_late = 0  # measurements older than the kept history
+
+    # ------------------------------------------------------------------------------ state
+    @property
+    def initialized(self) -> bool:
+        return bool(self._post) or self._base is not None
+
+    @property
+    def newest_t_s(self) -> float | None:
+        if self._post:
+            return self._post[-1].t_s
+        return None if self._base is None else self._base.t_s
+
+    def reset(self) -> None:
+        self._meas.clear()
+        self._post.clear()
+        self._base = None
+
+    def _newest(self) -> _Posterior | None:
+        return self._post[-1] if self._post else self._base
+
+    # ------------------------------------------------------------------------ measurements
+    def add(self, m: Measurement) -> bool:
+        """Fuse a measurement by its timestamp. False: it was dropped (older than the history,
+        or not finite)."""
+        if not (np.all(np.isfinite(m.z_mm)) and np.all(np.isfinite(m.var_mm2))):
+            return False
+        newest = self.newest_t_s
+        if newest is None:
+            self._meas.append(m)
+            self._post.append(self._initial(m))
+            return True
+        if self._base is not None and m.t_s < self._base.t_s:
+            self.dropped_late += 1
+            return False
+        times = [x.t_s for x in self._meas]
+        i = bisect.bisect_right(times, m.t_s)
+        self._meas.insert(i, m)
+        del self._post[i:]
+        start = self._post[i - 1] if i > 0 else self._base
+        assert start is not None
+        post = start
+        for meas in self._meas[i:]:
+            post = self._fuse(post, meas)
+            self._post.append(post)
+        self._prune()
+        return True
+
+    def _initial(self, m: Measurement) -> _Posterior:
+        x = np.zeros((3, 3))
+        x[:, 0] = m.z_mm
+        p = np.zeros((3, 3, 3))
+        p[:, 0, 0] = m.var_mm2
+        p[:, 1, 1] = self._v0
+        p[:, 2, 2] = self._a0
+        return _Posterior(m.t_s, x, p)
+
+    def _fuse(self, prior: _Posterior, m: Measurement) -> _Posterior:
+        h = max(m.t_s - prior.t_s, 0.0)
+        f = transition(h)
+        x = prior.x @ f.T  # each axis' state row, propagated
+        p = f @ prior.p @ f.T + process_noise(h, self.q)
+        if m.reset_position:
+            # re-acquired after a gap: the other tracker's estimate may be off by its bias
+            # (eye cameras: ≈0.5 mm); jumping the position, not the velocity, keeps that offset
+            # from being read as motion
+            x = x.copy()
+            x[:, 0] = m.z_mm
+            x[:, 2] = 0.0
+            p = p.copy()
+            p[:, 0, :] = 0.0
+            p[:, :, 0] = 0.0
+            p[:, 0, 0] = m.var_mm2
+            return _Posterior(m.t_s, x, p)
+        s = p[:, 0, 0] + m.var_mm2  # innovation variance per axis (H = [1, 0, 0])
+        k = p[:, :, 0] / s[:, None]  # (3 axes, 3)
+        x = x + k * (m.z_mm - x[:, 0])[:, None]
+        p = p - k[:, :, None] * p[:, 0, None, :]
+        p = 0.5 * (p + np.transpose(p, (0, 2, 1)))  # keep it symmetric against rounding
+        return _Posterior(m.t_s, x, p)
+
+    def _prune(self) -> None:
+        newest = self._post[-1].t_s
+        n = 0
+        while n < len(self._meas) - 1 and self._meas[n].t_s < newest - self.history_s:
+            n += 1
+        if n:
+            self._base = self._post[n - 1]
+            del self._meas[:n]
+            del self._post[:n]
+
+    # -------------------------------------------------------------------------- prediction
+    def predict(self, t_s: float, order: int = 2) -> tuple[Vec, Vec] | None:
+        """(position, velocity) of the apex at `t_s` by the motion model, the acceleration used up
+        to `order` (1: constant velocity, 2: constant acceleration). None before any measurement."""
+        post = self._newest()
+        if post is None:
+            return None
+        h = min(t_s - post.t_s, self.max_horizon_s)
+        x = post.x
+        pos = x[:, 0] + x[:, 1] * h
+        vel = x[:, 1].copy()
+        if order >= 2:
+            pos = pos + 0.5 * x[:, 2] * h * h
+            vel = vel + x[:, 2] * h
+        return pos, vel
+
+    def position_sd_mm(self) -> Vec | None:
+        post = self._newest()
+        return None if post is None else np.sqrt(post.p[:, 0, 0])
