@@ -28,7 +28,8 @@ Vec3 = tuple[float, float, float]
 # "pupil+aiming+compensated" feeds forward p_n as expected when the galvos apply it
 # (control/aiming.py); and "predictive" (issue 14): a Kalman estimate of the eye, latency
 # compensation of the robot and the aiming chain on it, and the eye's velocity fed forward
-# (control/estimator.py, control/predictor.py). No setting changes what the paper's three do (SPEC §2).
+# (control/estimator.py, control/predictor.py). No setting changes what the paper's three do
+# (SPEC §2).
 Mode = Literal["eye", "pupil", "pupil+aiming", "pupil+aiming+compensated", "predictive"]
 MODES: tuple[str, ...] = get_args(Mode)
 PAPER_MODES: tuple[str, ...] = ("eye", "pupil", "pupil+aiming")
@@ -108,9 +109,13 @@ class ControlConfig:
     compensation_window_s: float = _f(gt=0, le=1)
     compensation_diff_frames: int = _f(ge=1, le=100)
     # mode predictive only (control/estimator.py, control/predictor.py); the other modes never
-    # read these. The Kalman filter's white-jerk spectral density (mm²/s⁵; 0 would be a rigid
-    # constant acceleration for ever)
-    predictive_jerk_psd_mm2_s5: float = _f(gt=0, le=1e12)
+    # read these. The Kalman filter's white-jerk spectral density per axis x, y, z (mm²/s⁵; 0
+    # would be a rigid constant acceleration for ever)
+    predictive_jerk_psd_mm2_s5: Vec3 = field(metadata=bounds(gt=0, le=1e12))
+    # a measurement this many σ from the prediction is a manoeuvre: the axis' jerk noise × factor
+    predictive_maneuver_gate_sigma: float = _f(gt=0, le=100)
+    predictive_maneuver_q_factor: float = _f(ge=1, le=1e9)
+    predictive_maneuver_hold_ms: float = _f(ge=0, le=1000)
     # the trackers' measurement noise (1σ, per robot-frame axis x, y, z), µm
     predictive_pupil_noise_um: Vec3 = field(metadata=bounds(gt=0, le=10_000))
     predictive_eye_noise_um: Vec3 = field(metadata=bounds(gt=0, le=10_000))
@@ -125,6 +130,8 @@ class ControlConfig:
     # the robot's chain as the controller models it: its 5 % onset lag and its servo's lag
     predictive_robot_lag_ms: float = _f(ge=0, le=500)
     predictive_robot_tau_ms: float = _f(ge=0, le=200)
+    # the eye velocity fed forward to the robot: low-passed with this time constant
+    predictive_robot_velocity_tau_s: float = _f(ge=0, le=10)
     # from the write to the offset / the stage's position being in effect
     predictive_galvo_lead_ms: float = _f(ge=0, le=100)
     predictive_stage_lead_ms: float = _f(ge=0, le=200)

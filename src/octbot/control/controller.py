@@ -115,7 +115,8 @@ class Controller:
         # mode predictive (control/estimator.py, control/predictor.py)
         self.estimator = EyeEstimator(
             np.array(c.predictive_jerk_psd_mm2_s5), c.predictive_history_s,
-            c.predictive_max_horizon_s,
+            c.predictive_max_horizon_s, c.predictive_maneuver_gate_sigma,
+            c.predictive_maneuver_q_factor, c.predictive_maneuver_hold_ms * 1e-3,
         )
         self.scanner = ScannerPredictor(
             c.predictive_robot_lag_ms * 1e-3, c.predictive_robot_tau_ms * 1e-3, c.period_s
@@ -151,7 +152,7 @@ class Controller:
                 target_ok = _finite(target)
                 if target_ok:
                     self.average.push(np.asarray(target))
-                    if inp.mode == PREDICTIVE_MODE:
+                    if inp.mode == PREDICTIVE_MODE and not self._pupil_led(est.t_s):
                         self.estimator.add(Measurement(est.t_s, np.asarray(target), self._eye_var))
                 xs = [float(e[0]) for e in (target, other) if e is not None and _finite(e)]
                 tx = float(target[0]) if target_ok else None  # type: ignore[index]
@@ -337,6 +338,13 @@ class Controller:
                 depth_apex = at_depth + self._standoff + p
                 self.estimator.add(Measurement(t_depth, depth_apex, axial_var))
 
+    def _pupil_led(self, t_s: float) -> bool:
+        """Whether the pupil tracker was feeding the estimate at `t_s`: then the eye cameras'
+        frames are left out. Their Table I accuracy (≈0.3 mm laterally, 0.6–0.8 mm axially, mostly
+        bias) is 25–50× the pupil tracker's: they would add bias, not information."""
+        t = self._pupil_fed_t
+        return t is not None and t_s <= t + self.cfg.control.pupil_lost_after_s
+
     def _scanner_at(self, t_s: float, robot: RobotFeedback) -> Vec | None:
         """The scanner at a frame's capture: its feedback interpolated, or for a frame newer than
         the feedback, the predictor's."""
@@ -344,9 +352,10 @@ class Controller:
 
     def _robot_setpoint(self, t_s: float, fallback: Vec) -> Vec:
         """The eye where it will be when a setpoint sent now has acted (the robot's chain, as the
-        predictor models it), less the stand-off. The velocity fed forward is low-passed over that
-        same lead: the robot cannot follow faster motion (the galvos do), and a 60 ms lead on a
-        20 Hz velocity would shake it against its own limits."""
+        predictor models it), less the stand-off. The velocity fed forward is the sustained one,
+        low-passed over control.predictive_robot_velocity_tau_s: the galvos take the fast motion,
+        and a 60 ms lead on a step's or a 20 Hz sine's velocity would only throw the robot past
+        the eye (measured: a 2.2 mm overshoot after a 5 mm step with a 60 ms low-pass)."""
         pred = self.estimator.predict(t_s, order=1)
         if pred is None:
             return fallback
@@ -355,7 +364,7 @@ class Controller:
         # and advances on no prediction; the reference arm takes the axial motion meanwhile
         vel = vel * LATERAL
         c = self.cfg.control
-        a = c.period_s / (self._robot_lead_s + c.period_s)
+        a = c.period_s / (c.predictive_robot_velocity_tau_s + c.period_s)
         self._robot_velocity = self._robot_velocity + a * (vel - self._robot_velocity)
         return pos + self._robot_velocity * self._robot_lead_s - self._standoff
 

@@ -5,16 +5,20 @@ corneal apex in the robot frame, each with the time its frame was taken (not whe
 asks for the apex at any later time.
 
 Motion model: per axis, a constant acceleration driven by white jerk of spectral density q
-(mm²/s⁵), the axes independent. Why acceleration and not only velocity: the aiming chain has to
-predict ≈10 ms past the newest frame; a constant-velocity prediction of a sine lags it by a phase
-that grows as (ωL)², a constant-acceleration one as (ωL)³, and the eye's own motions (a stage
-step's 0.3 g ramps, physiologic tremor) do accelerate over that horizon.
+(mm²/s⁵, one per axis), the axes independent. Why acceleration and not only velocity: the aiming
+chain has to predict ≈10 ms past the newest frame; a constant-velocity prediction of a sine errs
+by a fraction that grows as (ωL)², a constant-acceleration one as (ωL)³, and the eye's own motions
+(a stage step's 0.3 g ramps, physiologic tremor) do accelerate over that horizon.
 
 Timestamps, not arrival order: the pupil tracker's frames arrive ≈5 ms after they were taken, the
 eye cameras' ≈75 ms after, so every eye-camera measurement is older than the pupil samples fused
 before it. Each fused measurement keeps its posterior; a late one is inserted where its timestamp
 puts it and the measurements after it are fused again from the posterior before it. One older than
 the kept history (`history_s`) is dropped and counted.
+
+The process noise is raised on an axis whose innovation lies beyond a gate (a manoeuvre: the eye
+starts a step): low noise while the eye holds still or drifts, the bandwidth of a fast filter
+while it jumps.
 
 A tracker that drops out leaves the estimate predicting from its last measurements; `predict`
 extrapolates at most `max_horizon_s` past the newest one (beyond it, the position extrapolated so
@@ -41,11 +45,11 @@ def transition(h_s: float) -> Arr:
     return np.array([[1.0, h_s, 0.5 * h_s * h_s], [0.0, 1.0, h_s], [0.0, 0.0, 1.0]])
 
 
-def process_noise(h_s: float, q: float) -> Arr:
+def process_noise(h_s: float, q: Arr) -> Arr:
     """Discretized white-jerk noise over h (the exact integral for the constant-acceleration
-    model)."""
+    model), per axis: q holds each axis' spectral density, the result is (axes, 3, 3)."""
     h2, h3, h4, h5 = h_s**2, h_s**3, h_s**4, h_s**5
-    return q * np.array(
+    return np.asarray(q, dtype=float)[:, None, None] * np.array(
         [
             [h5 / 20.0, h4 / 8.0, h3 / 6.0],
             [h4 / 8.0, h3 / 3.0, h2 / 2.0],
@@ -67,6 +71,7 @@ class _Posterior:
     t_s: float
     x: Arr  # (3 axes, 3 states)
     p: Arr  # (3 axes, 3, 3)
+    maneuver_until_s: Arr  # per axis: the raised process noise holds until then
 
 
 class EyeEstimator:
@@ -74,15 +79,21 @@ class EyeEstimator:
 
     def __init__(
         self,
-        jerk_psd_mm2_s5: float,
+        jerk_psd_mm2_s5: Vec,
         history_s: float,
         max_horizon_s: float,
+        maneuver_gate_sigma: float = 3.0,
+        maneuver_q_factor: float = 1000.0,
+        maneuver_hold_s: float = 0.02,
         initial_velocity_sd_mm_s: float = 100.0,
         initial_accel_sd_mm_s2: float = 3000.0,
     ) -> None:
-        self.q = jerk_psd_mm2_s5
+        self.q = np.broadcast_to(np.asarray(jerk_psd_mm2_s5, dtype=float), (3,)).copy()
         self.history_s = history_s
         self.max_horizon_s = max_horizon_s
+        self.gate2 = maneuver_gate_sigma**2
+        self.maneuver_q_factor = maneuver_q_factor
+        self.maneuver_hold_s = maneuver_hold_s
         self._v0 = initial_velocity_sd_mm_s**2
         self._a0 = initial_accel_sd_mm_s2**2
         self._meas: list[Measurement] = []
@@ -127,10 +138,16 @@ class EyeEstimator:
         i = bisect.bisect_right(times, m.t_s)
         self._meas.insert(i, m)
         del self._post[i:]
-        start = self._post[i - 1] if i > 0 else self._base
-        assert start is not None
-        post = start
-        for meas in self._meas[i:]:
+        rest = self._meas[i:]
+        if i > 0:
+            post = self._post[i - 1]
+        elif self._base is not None:
+            post = self._base
+        else:  # older than every one so far, with nothing before them: it starts the filter
+            post = self._initial(m)
+            self._post.append(post)
+            rest = rest[1:]
+        for meas in rest:
             post = self._fuse(post, meas)
             self._post.append(post)
         self._prune()
@@ -143,13 +160,26 @@ class EyeEstimator:
         p[:, 0, 0] = m.var_mm2
         p[:, 1, 1] = self._v0
         p[:, 2, 2] = self._a0
-        return _Posterior(m.t_s, x, p)
+        return _Posterior(m.t_s, x, p, np.full(3, -np.inf))
 
     def _fuse(self, prior: _Posterior, m: Measurement) -> _Posterior:
         h = max(m.t_s - prior.t_s, 0.0)
         f = transition(h)
         x = prior.x @ f.T  # each axis' state row, propagated
-        p = f @ prior.p @ f.T + process_noise(h, self.q)
+        fpf = f @ prior.p @ f.T
+        p = fpf + process_noise(h, self.q)
+        # manoeuvre: a measurement beyond the gate on an axis says the eye's jerk is not the
+        # stationary eye's: that axis' process noise is raised for this step, so the estimate
+        # follows a step within a frame or two instead of lagging it by the low-noise bandwidth
+        # (held for a while: the first frames of a step correct the position, the acceleration
+        # state needs a few more at the raised bandwidth)
+        nu2 = (m.z_mm - x[:, 0]) ** 2
+        outside = nu2 > self.gate2 * (p[:, 0, 0] + m.var_mm2)
+        until = np.where(outside, m.t_s + self.maneuver_hold_s, prior.maneuver_until_s)
+        raised = until >= m.t_s
+        if np.any(raised):
+            q = np.where(raised, self.q * self.maneuver_q_factor, self.q)
+            p = fpf + process_noise(h, q)
         if m.reset_position:
             # re-acquired after a gap: the other tracker's estimate may be off by its bias
             # (eye cameras: ≈0.5 mm); jumping the position, not the velocity, keeps that offset
@@ -161,13 +191,13 @@ class EyeEstimator:
             p[:, 0, :] = 0.0
             p[:, :, 0] = 0.0
             p[:, 0, 0] = m.var_mm2
-            return _Posterior(m.t_s, x, p)
+            return _Posterior(m.t_s, x, p, until)
         s = p[:, 0, 0] + m.var_mm2  # innovation variance per axis (H = [1, 0, 0])
         k = p[:, :, 0] / s[:, None]  # (3 axes, 3)
         x = x + k * (m.z_mm - x[:, 0])[:, None]
         p = p - k[:, :, None] * p[:, 0, None, :]
         p = 0.5 * (p + np.transpose(p, (0, 2, 1)))  # keep it symmetric against rounding
-        return _Posterior(m.t_s, x, p)
+        return _Posterior(m.t_s, x, p, until)
 
     def _prune(self) -> None:
         newest = self._post[-1].t_s
