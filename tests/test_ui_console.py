@@ -76,7 +76,8 @@ async def test_gate_runs_commands_on_the_daemons_loop(manual_cfg: config.Config)
     assert daemon.ops.mode == "pupil"
     # bad input: the daemon's own ValueError text, for the operator to read
     assert await gate.submit("mode", "fast", LOCAL) == (
-        "mode must be one of eye, pupil, pupil+aiming, pupil+aiming+compensated, got 'fast'"
+        "mode must be one of eye, pupil, pupil+aiming, pupil+aiming+compensated, predictive, "
+        "got 'fast'"
     )
     assert await gate.submit("acquire", None, Caller("::1", True)) == own_error(daemon, "acquire")
     # a client elsewhere is refused before anything reaches the daemon
