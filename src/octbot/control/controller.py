@@ -130,6 +130,7 @@ class Controller:
         self._pupil_fed_t: float | None = None
         self._pupil_depth: float | None = None
         self._robot_velocity = np.zeros(3)  # the eye velocity fed to the robot, low-passed
+        self._modelling = c.mode == PREDICTIVE_MODE  # the scanner's model is fed (this cycle)
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None, float | None]:
@@ -198,9 +199,15 @@ class Controller:
                 f"({self.trajectory.last_error})"
             )
         fault = inp.fault or latched or self._crosscheck_fault or self._planner_fault
+        # the scanner's model runs in mode predictive only (≈40 µs a cycle here, for nothing in
+        # the paper's modes); entering the mode restarts it from the next command that leaves
+        self._modelling = inp.mode == PREDICTIVE_MODE
+        if not self._modelling and self.scanner.started:
+            self.scanner.stop()
         if robot_ok:
             self.aiming.add_robot(robot.t_s, robot.position_mm)  # type: ignore[union-attr]
-            self.scanner.feedback(robot.t_s, robot.position_mm)  # type: ignore[union-attr]
+            if self._modelling:
+                self.scanner.feedback(robot.t_s, robot.position_mm)  # type: ignore[union-attr]
 
         eye_found, nearest_x, target_cam_x = self._take_eye_samples(inp)
         p = self._pupil_error(inp)
@@ -451,6 +458,8 @@ class Controller:
 
     def _sent(self, t_s: float, robot_mm: Vec) -> None:
         """The command that left, into the scanner's model (it predicts from what was sent)."""
+        if not self._modelling:
+            return
         if not self.scanner.started:
             self.scanner.reset(t_s, robot_mm)
         self.scanner.sent(t_s, robot_mm)
@@ -470,6 +479,7 @@ class Controller:
         cmd = self.supervisor.check(t_s, Command(held, (0.0, 0.0), c.stage_neutral_mm), None)
         self.trajectory.accept(cmd.robot_mm, cmd.robot_mm)
         self.faults.note_command(cmd.robot_mm)
+        self._modelling = mode == PREDICTIVE_MODE
         self._sent(t_s, cmd.robot_mm)
         return ControlOutput(
             command=cmd,

@@ -46,6 +46,13 @@ class ScannerPredictor:
     def started(self) -> bool:
         return self._t is not None
 
+    def stop(self) -> None:
+        """Out of use (another mode): forget everything; `reset` starts it again."""
+        self._knots.clear()
+        self._t = None
+        self._fb = None
+        self._fb_model = None
+
     def reset(self, t_s: float, position_mm: Vec) -> None:
         self._knots.clear()
         self._knots.append((t_s, np.array(position_mm, dtype=float)))
