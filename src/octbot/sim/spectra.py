@@ -73,6 +73,24 @@ if HAVE_NUMBA:
     _HALF = np.float32(0.5)
     _ONE = np.float32(1.0)
 
+    @numba.njit(inline="always", fastmath=True)
+    def _wrapped(x):  # type: ignore[no-untyped-def]
+        """x reduced to [−π, π) (float32, where the polynomials below hold)."""
+        q = x * _INV_2PI
+        return (q - np.floor(q + _HALF)) * _2PI
+
+    @numba.njit(inline="always", fastmath=True)
+    def _cos_poly(y2):  # type: ignore[no-untyped-def]
+        """cos(y) from y² for |y| ≤ π (Horner on the Taylor coefficients _C1…_C7)."""
+        p = _C7
+        p = p * y2 + _C6
+        p = p * y2 + _C5
+        p = p * y2 + _C4
+        p = p * y2 + _C3
+        p = p * y2 + _C2
+        p = p * y2 + _C1
+        return p * y2 + _ONE
+
     @numba.njit(nogil=True, fastmath=True, cache=True)
     def _fringes_numba(two_dk, phi, d_two_dk, shift, depth, theta0, amp, acc_out,
                        k_row):  # type: ignore[no-untyped-def]
@@ -97,20 +115,8 @@ if HAVE_NUMBA:
                 d = depth[a, c]
                 t0 = theta0[a, c]
                 for s in range(n_s):
-                    x = t0 + k_row[s] * d + phi[s]
-                    q = x * _INV_2PI
-                    r = q - np.floor(q + _HALF)
-                    y = r * _2PI
-                    y2 = y * y
-                    p = _C7
-                    p = p * y2 + _C6
-                    p = p * y2 + _C5
-                    p = p * y2 + _C4
-                    p = p * y2 + _C3
-                    p = p * y2 + _C2
-                    p = p * y2 + _C1
-                    p = p * y2 + _ONE
-                    acc[s] += A * p
+                    y = _wrapped(t0 + k_row[s] * d + phi[s])
+                    acc[s] += A * _cos_poly(y * y)
 
     _M1 = np.uint64(0xBF58476D1CE4E5B9)
     _M2 = np.uint64(0x94D049BB133111EB)
@@ -203,19 +209,9 @@ if HAVE_NUMBA:
                       + w4 * g[4, 0, a] + w5 * g[5, 0, a])
                 gi = (w0 * g[0, 1, a] + w1 * g[1, 1, a] + w2 * g[2, 1, a] + w3 * g[3, 1, a]
                       + w4 * g[4, 1, a] + w5 * g[5, 1, a])
-                x = theta0[a] + (k0 + sh * dk) * zc[a] + ph
-                qq = x * _INV_2PI
-                r = qq - np.floor(qq + _HALF)
-                y = r * _2PI
+                y = _wrapped(theta0[a] + (k0 + sh * dk) * zc[a] + ph)
                 y2 = y * y
-                p = _C7
-                p = p * y2 + _C6
-                p = p * y2 + _C5
-                p = p * y2 + _C4
-                p = p * y2 + _C3
-                p = p * y2 + _C2
-                p = p * y2 + _C1
-                p = p * y2 + _ONE
+                p = _cos_poly(y2)
                 t = _S7
                 t = t * y2 + _S6
                 t = t * y2 + _S5
