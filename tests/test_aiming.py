@@ -3,18 +3,14 @@ truth, and the paper's modes untouched by it."""
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import pytest
 
+from closed_loop import closed_loop
 from octbot import config
 from octbot.config import COMPENSATED_MODE, PAPER_MODES
 from octbot.control.aiming import AimingCompensator
-from octbot.control.controller import ControlInput, Controller
-from octbot.control.safety import SafetySupervisor
 from octbot.control.state_machine import TrackingState
-from octbot.state import EyeEstimate, PupilEstimate, RobotFeedback
 
 PERIOD = 0.004
 LATENCY = 0.009  # frame taken 9 ms before the cycle that uses it
@@ -105,42 +101,11 @@ def test_unknown_capture_time_falls_back_to_plain_feed_forward() -> None:
 
 # ------------------------------------------------------------------- the modes, in a closed loop
 def _closed_loop(cfg: config.Config, mode: str, cycles: int = 500) -> list[tuple[float, ...]]:
-    """The controller against a toy plant (the robot follows its commands 12 cycles late) and an
-    eye that pursues at 20 mm/s, then steps 2 mm: every cycle's commands (robot, galvo, stage)."""
-    c = cfg.control
-    ctl = Controller(cfg, SafetySupervisor(cfg))
-    apex0 = np.array(cfg.sim.head.position_mm) + np.array([0.0, -cfg.sim.head.ipd_mm / 2, 0.0])
-    start = apex0 - np.array([c.working_distance_mm, 0.0, 0.0])
-    lag: deque[np.ndarray] = deque([start] * 12, maxlen=12)
-    prev = start
-    eye_est: tuple[int, EyeEstimate] | None = None
-    log: list[tuple[float, ...]] = []
-    for n in range(cycles):
-        t = n * c.period_s
-        eye = apex0 + np.array([0.0, 20.0 * max(t - 0.2, 0.0), 0.0])
-        if t >= 1.2:
-            eye = eye + np.array([0.0, 0.0, 2.0])
-        robot = lag[0]
-        if n % 7 == 0:  # the eye cameras' ≈38 fps together
-            eye_est = (n, EyeEstimate(t, "left", eye.copy(), None))
-        focal = prev + np.array([c.working_distance_mm, 0.0, 0.0])
-        rel = eye + np.array([c.apex_to_pupil_mm, 0.0, 0.0]) - focal
-        inp = ControlInput(
-            t_s=t,
-            robot=RobotFeedback(t, robot, (robot - prev) / c.period_s),
-            eye=(eye_est, None),
-            pupil=(n, PupilEstimate(t - 0.005, True, rel)),
-            armed=True,
-            mode=mode,
-        )
-        out = ctl.run_step(inp)
-        assert out is not None
-        prev = robot
-        lag.append(out.command.robot_mm.copy())
-        cmd = out.command
-        log.append((*cmd.robot_mm.tolist(), *cmd.galvo_mm, cmd.stage_mm))
-    assert out.state is TrackingState.TRACK_PUPIL or mode == "eye"
-    return log
+    """The controller against closed_loop's toy plant, the eye pursuing at 20 mm/s, then stepping
+    2 mm: every cycle's commands (robot, galvo, stage)."""
+    log = closed_loop(cfg, mode, cycles, step_at_s=1.2)
+    assert log[-1][1] is TrackingState.TRACK_PUPIL or mode == "eye"
+    return [cmd for _, _, cmd in log]
 
 
 OTHER_COMPENSATION = {

@@ -6,20 +6,17 @@ untouched by its settings."""
 from __future__ import annotations
 
 import random
-from collections import deque
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 
+from closed_loop import closed_loop
 from octbot import config
 from octbot.config import PAPER_MODES, PREDICTIVE_MODE
-from octbot.control.controller import ControlInput, Controller
 from octbot.control.estimator import EyeEstimator, Measurement
 from octbot.control.predictor import ScannerPredictor
-from octbot.control.safety import SafetySupervisor
 from octbot.control.state_machine import TrackingState
-from octbot.state import EyeEstimate, PupilEstimate, RobotFeedback
 from test_safety import _check, _run, events
 
 FPS = 230.0
@@ -174,42 +171,9 @@ def test_the_smith_correction_takes_the_measured_offset() -> None:
 # -------------------------------------------------------------- the mode, in a closed loop
 def _loop(cfg: config.Config, mode: str, cycles: int, pupil_until: float = 1e9,
           eye_until: float = 1e9) -> list[tuple[float, TrackingState, tuple[float, ...]]]:
-    """The controller against a toy plant (the robot follows its commands 12 cycles late), an eye
-    pursuing at 20 mm/s; the pupil tracker and the eye cameras stop at the given times."""
-    c = cfg.control
-    ctl = Controller(cfg, SafetySupervisor(cfg))
-    apex0 = np.array(cfg.sim.head.position_mm) + np.array([0.0, -cfg.sim.head.ipd_mm / 2, 0.0])
-    start = apex0 - np.array([c.working_distance_mm, 0.0, 0.0])
-    lag: deque[np.ndarray] = deque([start] * 12, maxlen=12)
-    prev = start
-    eye_est: tuple[int, EyeEstimate] | None = None
-    pupil: tuple[int, PupilEstimate] | None = None
-    log = []
-    for n in range(cycles):
-        t = n * c.period_s
-        eye = apex0 + np.array([0.0, 20.0 * max(t - 0.2, 0.0), 0.0])
-        robot = lag[0]
-        if n % 7 == 0 and t < eye_until:
-            eye_est = (n, EyeEstimate(t, "left", eye.copy(), None))
-        if t < pupil_until:
-            focal = prev + np.array([c.working_distance_mm, 0.0, 0.0])
-            rel = eye + np.array([c.apex_to_pupil_mm, 0.0, 0.0]) - focal
-            pupil = (n, PupilEstimate(t - 0.005, True, rel))
-        inp = ControlInput(
-            t_s=t,
-            robot=RobotFeedback(t, robot, (robot - prev) / c.period_s),
-            eye=(eye_est, None),
-            pupil=pupil,
-            armed=True,
-            mode=mode,
-        )
-        out = ctl.run_step(inp)
-        assert out is not None
-        prev = robot
-        lag.append(out.command.robot_mm.copy())
-        cmd = out.command
-        log.append((t, out.state, (*cmd.robot_mm.tolist(), *cmd.galvo_mm, cmd.stage_mm)))
-    return log
+    """The controller against closed_loop's toy plant, an eye pursuing at 20 mm/s; the pupil
+    tracker and the eye cameras stop at the given times."""
+    return closed_loop(cfg, mode, cycles, pupil_until_s=pupil_until, eye_until_s=eye_until)
 
 
 def test_the_mode_tracks_a_pursuit(cfg: config.Config) -> None:
