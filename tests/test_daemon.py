@@ -162,3 +162,25 @@ def test_image_sensors_drive_the_same_daemon(cfg: config.Config) -> None:
     truth = np.array(cfg.sim.head.position_mm) + np.array([0.0, -cfg.sim.head.ipd_mm / 2, 0.0])
     assert np.linalg.norm(eye.left_mm - truth) < 2.0
     assert status.state in ("TrackEye", "TrackPupil")
+
+
+def test_a_failing_recorder_hook_stops_the_recording_not_the_rig(cfg: config.Config) -> None:
+    """The recorder's two hooks, the loop's tap and the robot slot's subscriber, raise: each is
+    removed and the loop and the robot's driver go on (the recording is no safety path)."""
+
+    def broken(*_args: object) -> None:
+        raise RuntimeError("recorder bug")
+
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await until(d, 0.5)
+        d.loop.tap = broken
+        d.state.robot.subscribe(broken)
+        cycles, robot_seq = d.loop.stats.cycles, d.state.robot.seq
+        await until(d, 1.0)
+        return (d.loop.tap, d.state.robot._on_put, d.loop.stats.cycles - cycles,
+                d.state.robot.seq - robot_seq, d.loop.stats.step_errors)
+
+    tap, hook, cycles, samples, step_errors = run_daemon(cfg, script)
+    assert tap is None and hook is None
+    assert cycles >= 120 and samples >= 100  # 0.5 s: 125 cycles, 125 EGM samples at 250 Hz
+    assert step_errors == 0

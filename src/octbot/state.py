@@ -8,6 +8,7 @@ focal point (the robot holds the scanner's orientation fixed). Times: seconds, d
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -20,6 +21,8 @@ from numpy.typing import NDArray
 Vec = NDArray[np.float64]
 
 S = TypeVar("S")
+
+log = logging.getLogger("octbot.state")
 
 
 def vec(x: float, y: float, z: float) -> Vec:
@@ -157,7 +160,11 @@ class Slot(Generic[S]):
             self.history.append(stamped)
             self.latest = stamped
             if self._on_put is not None:  # under the lock: in the order put (a deque append)
-                self._on_put(stamped)
+                try:
+                    self._on_put(stamped)
+                except Exception:  # a subscriber (the recorder) must not fail a driver's put
+                    self._on_put = None
+                    log.exception("a subscriber of a slot failed and was removed")
             return stamped
 
     def subscribe(self, hook: Callable[[Stamped[S]], None] | None) -> Stamped[S] | None:

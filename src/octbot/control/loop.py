@@ -480,7 +480,11 @@ class ControlLoop:
     def _tap(self, out: ControlOutput | None, status: ControlStatus | None) -> None:
         tap, inp = self.tap, self._inp
         if tap is not None and inp is not None:
-            tap(inp, out, status, self._held)
+            try:
+                tap(inp, out, status, self._held)
+            except Exception:  # the recording is no safety path: it stops, the loop goes on
+                self.tap = None
+                log.exception("the recorder's tap failed: steps are no longer recorded")
 
     async def run(self) -> None:
         """Run until cancelled: on the clock's own thread where it has one, else on this loop."""
