@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -306,29 +307,39 @@ def test_serve_record_writes_a_file_that_mcap_reads(tmp_path: Path) -> None:
 
 
 def test_kill_9_keeps_all_but_the_last_second(tmp_path: Path) -> None:
+    """Killed once its own status lines say it has run N s of control steps, the file holds
+    steps spanning all but the last second of them (flushed every 0.5 s). The daemon's own clock
+    is the measure, not the test's: a slow start or a stalled host changes neither side."""
     n_s = 4.0
     p = _serve(["--record", str(tmp_path)], start_new_session=True)
+    t_first = t_last = None
     try:
         assert p.stdout is not None
-        # the clock starts with the loop's first cycle: the first status line
-        end = time.monotonic() + 60
-        for line in p.stdout:
-            if line.startswith("t=") or time.monotonic() > end:
+        end = time.monotonic() + 60 + n_s
+        for line in p.stdout:  # a status line a second: "t=   1.23 s  TrackEye  ..."
+            if time.monotonic() > end:
                 break
-        t_first = time.monotonic()
-        wait_for(lambda: time.monotonic() - t_first >= n_s, n_s + 5, "the run to last N s")
+            m = re.match(r"t=\s*([0-9.]+) s  (?!waiting)", line)
+            if m is None:
+                continue
+            t_last = float(m.group(1))
+            t_first = t_last if t_first is None else t_first
+            if t_last - t_first >= n_s:
+                break
         os.kill(p.pid, signal.SIGKILL)
     finally:
         p.kill()
         p.wait(timeout=10)
         if p.stdout is not None:
             p.stdout.close()
+    assert t_first is not None and t_last is not None and t_last - t_first >= n_s, (
+        "the daemon never reported N s of control steps")
     (path,) = tmp_path.glob("octbot-*.mcap")
     rec = reader.read(path)
     assert rec.truncated
     steps = rec.topic("/control/step")
     span = steps[-1].t_s - steps[0].t_s
-    assert span >= n_s - 1.0, f"only {span:.2f} s of steps readable"
+    assert span >= (t_last - t_first) - 1.0, f"only {span:.2f} s of steps readable"
 
 
 def test_the_record_command_starts_and_stops_a_recording(tmp_path: Path) -> None:
