@@ -1,4 +1,5 @@
-"""The command line: serve · experiment · bench · check · calibrate · sim-robot · sim-zaber.
+"""The command line: serve · experiment · report · bench · check · calibrate · sim-robot ·
+sim-zaber.
 
 Errors are one clear line on stderr, `octbot: error: ...` (argparse's own: `octbot CMD: error:
 ...`), naming the key, file or row at fault, and an exit code:
@@ -243,6 +244,22 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     print(json.dumps(metrics))
     print(f"wrote {out / 'metrics.json'}", file=sys.stderr)
     return 0
+
+
+# ---------------------------------------------------------------------------------------- report
+def cmd_report(args: argparse.Namespace) -> int:
+    from octbot.report.build import make_report
+
+    cfg = _load(args)
+    data = make_report(cfg, args.out, experiments=args.experiments, modes=args.modes,
+                       variants=args.variants, jobs=args.jobs, quick=args.quick,
+                       resume=args.resume)
+    failed = [r for r in data["runs"] if not r["ok"]]
+    print(json.dumps({"report": str(args.out / "report.html"), "runs": len(data["runs"]),
+                      "failed": len(failed), "wall_s": data["wall_s"],
+                      "robustness": data["robustness"]}))
+    print(f"wrote {args.out / 'report.html'} and report.json", file=sys.stderr)
+    return 0 if not failed else 1
 
 
 # the experiments' names (experiments.runner.NAMES; kept here so that `--help` imports no plots)
@@ -615,6 +632,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--profile", type=Path, help="motion profile CSV (t_s,x_mm,y_mm,z_mm)")
     e.add_argument("--out", type=Path, help="output folder (default out/NAME-MODE)")
     e.set_defaults(func=cmd_experiment)
+
+    rep = sub.add_parser(
+        "report", help="every experiment in every mode and plant variant: one HTML page"
+    )
+    rep.add_argument("--out", type=Path, required=True, metavar="DIR",
+                     help="folder for report.html, report.json and runs/")
+    rep.add_argument("--config", type=Path)
+    rep.add_argument("--modes", metavar="M1,M2", help=f"default: all ({','.join(MODES)})")
+    rep.add_argument("--experiments", metavar="E1,E2", help="default: all")
+    rep.add_argument("--variants", metavar="V1,V2",
+                     help="plant variants (default: all of nominal,lag80,noise2x)")
+    rep.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: the CPUs)")
+    rep.add_argument("--quick", action="store_true",
+                     help="shortened experiments (experiments.* keys), for tests and a first look")
+    rep.add_argument("--resume", action="store_true",
+                     help="keep the runs whose metrics.json is already there")
+    rep.set_defaults(func=cmd_report)
 
     b = sub.add_parser("bench", help="a measured benchmark; --json prints one JSON line")
     b.add_argument("name", help=" | ".join(BENCHES))

@@ -15,7 +15,7 @@ from typing import Any
 from octbot import config
 from octbot.clock import run_virtual
 from octbot.config import MODES, Config, ConfigError
-from octbot.experiments import oct_volumes, plots, protocols
+from octbot.experiments import oct_volumes, plots, protocols, traces
 from octbot.experiments.harness import real_time, volume_duration_s
 from octbot.sim import motion
 
@@ -68,6 +68,7 @@ def run(
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
     if name == "step":
         plots.step_plot(out_dir / "step.png", data, result)
+        traces.save_step_trace(out_dir / "step_trace.npz", data)
     elif name == "startle":
         plots.startle_plot(out_dir / "startle.png", data, result)
     elif name == "sweep":
