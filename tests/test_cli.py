@@ -57,7 +57,7 @@ def test_serve_shuts_down_cleanly_on_sigint() -> None:
 
 
 def test_every_subcommand_has_help() -> None:
-    for sub in ([], ["serve"], ["experiment"], ["bench"]):
+    for sub in ([], ["serve"], ["experiment"], ["report"], ["bench"]):
         r = subprocess.run([*OCTBOT, *sub, "--help"], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and "usage" in r.stdout
 
