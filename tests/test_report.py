@@ -4,7 +4,6 @@ is refused before any run; a failing run is an error in the page, not the end of
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 import shutil
@@ -256,8 +255,21 @@ def test_the_page_renders_in_a_headless_browser(report: tuple[Path, dict[str, An
     assert shot.stat().st_size > 50_000  # a page of tables and plots, not a blank one
 
 
-def test_outcome_is_a_plain_record() -> None:
-    from octbot.report.execute import Outcome
+def _dies_in_a_worker(cfg: config.Config) -> dict[str, Any]:
+    # a worker process that dies outright (as one killed for memory would); the report's own
+    # process, which builds this variant's config for the latency chain, is left alone
+    import multiprocessing
+    import os
 
-    o = Outcome(plan.Run("nominal", "step", "eye"), None, "boom", 1.0)
-    assert not o.ok and dataclasses.asdict(o)["error"] == "boom"
+    if multiprocessing.parent_process() is not None:
+        os._exit(9)
+    return {}
+
+
+def test_a_worker_that_dies_is_reported_not_fatal(tmp_path: Path) -> None:
+    variants = {"dies": plan.Variant("dies", "a worker that dies", _dies_in_a_worker)}
+    data = make_report(config.load(), tmp_path, experiments="startle", modes="eye,pupil",
+                       variants="dies", jobs=2, quick=True, known_variants=variants)
+    assert [r["ok"] for r in data["runs"]] == [False, False]
+    assert all(r["error"] for r in data["runs"])
+    assert "2 failed" in (tmp_path / "report.html").read_text()

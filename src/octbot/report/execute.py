@@ -14,6 +14,7 @@ import sys
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -118,7 +119,13 @@ def _in_pool(todo: list[Job], jobs: int, done: dict[Run, Outcome], bar: tqdm) ->
         while queue or running:
             while queue and len(running) < jobs:  # at most `jobs` in flight: the bar names them
                 job = queue.pop(0)
-                running[pool.submit(execute, job)] = job
+                try:
+                    running[pool.submit(execute, job)] = job
+                except BrokenProcessPool as exc:  # a worker died: the runs left cannot start
+                    done[job.run] = Outcome(job.run, None, f"not run: {exc}", None)
+                    bar.update(1)
+            if not running:
+                continue
             bar.set_postfix_str(", ".join(j.run.label for j in running.values()))
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in finished:
