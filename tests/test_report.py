@@ -273,3 +273,14 @@ def test_a_worker_that_dies_is_reported_not_fatal(tmp_path: Path) -> None:
     assert [r["ok"] for r in data["runs"]] == [False, False]
     assert all(r["error"] for r in data["runs"])
     assert "2 failed" in (tmp_path / "report.html").read_text()
+
+
+def test_the_startles_lunge_is_the_margins_test_a_fast_axis_is_a_violation() -> None:
+    block = {"max_axis_speed_mm_s": 100.0, "workspace_exits": 0, "min_standoff_mm": 64.0,
+             "configured_min_standoff_mm": 73.0, "planner_errors": 0, "safety_interventions": 0}
+    assert sections._verdict(block, "step")[0] == "VIOLATION"  # a stand-off the scanner made
+    assert sections._verdict(block, "startle")[0].startswith("safe; stand-off")
+    fast = {**block, "max_axis_speed_mm_s": 100.5}
+    assert sections._verdict(fast, "startle")[0] == "VIOLATION"
+    ok = {**block, "min_standoff_mm": 80.0}
+    assert sections._verdict(ok, "step") == ("safe", "good")

@@ -93,14 +93,29 @@ def _none(experiment: str) -> str:
     return f'<p class="note">Not run in this report (--experiments without {esc(experiment)}).</p>'
 
 
-def safety_ok(s: dict[str, Any]) -> bool:
+# Experiments in which the head itself comes at the scanner faster than the scanner may move and
+# farther than the stand-off margin (the startle: 30 mm at 300 mm/s against a 20 mm margin and
+# 100 mm/s, experiments.startle_*, issue 8 §3): their stand-off tests the margin, not the
+# controller, and is shown in their own section and column, not counted as the mode's violation
+LUNGE_EXPERIMENTS = frozenset({"startle"})
+
+
+def safety_ok(s: dict[str, Any], *, standoff: bool = True) -> bool:
     """SPEC's invariants on a run's safety block: ≤ 100 mm/s per axis, never out of the workspace,
-    never closer to a cornea than the configured stand-off."""
+    and (`standoff`) never closer to a cornea than the configured stand-off."""
     return (
         s["max_axis_speed_mm_s"] <= SPEC_MAX_AXIS_SPEED_MM_S + 1e-6
         and s["workspace_exits"] == 0
-        and s["min_standoff_mm"] >= s["configured_min_standoff_mm"] - 1e-9
+        and (not standoff or s["min_standoff_mm"] >= s["configured_min_standoff_mm"] - 1e-9)
     )
+
+
+def _verdict(s: dict[str, Any], experiment: str) -> tuple[str, str]:
+    if experiment in LUNGE_EXPERIMENTS and safety_ok(s, standoff=False):
+        if safety_ok(s):
+            return "safe", "good"
+        return "safe; stand-off: the lunge's (see startle)", ""
+    return ("safe", "good") if safety_ok(s) else ("VIOLATION", "bad")
 
 
 # ------------------------------------------------------------------------------------ Table I
@@ -337,9 +352,8 @@ def safety(ctx: Context) -> str:
     for r, o in ctx.outcomes.items():
         if o.ok and o.metrics is not None and "safety" in o.metrics:
             s = o.metrics["safety"]
-            ok = safety_ok(s)
             rows.append([r.variant, r.experiment, r.mode or "—", *(s.get(k) for k in SAFETY_KEYS),
-                         ("safe" if ok else "VIOLATION", "good" if ok else "bad")])
+                         _verdict(s, r.experiment)])
             classes.append("")
         elif not o.ok:
             rows.append([r.variant, r.experiment, r.mode or "—", *([None] * len(SAFETY_KEYS)),
@@ -348,21 +362,27 @@ def safety(ctx: Context) -> str:
     body = table(["plant", "experiment", "mode", *SAFETY_KEYS, "verdict"], rows, left=3)
     body += ('<p class="note">Safe: ≤ 100 mm/s per axis (SPEC §1), no workspace exit, never '
              "closer than the configured stand-off; planner errors and supervisor interventions "
-             "are counted, not violations (the supervisor's clamps are it doing its job).</p>")
+             "are counted, not violations (the supervisor's clamps are it doing its job). The "
+             "startle's lunge (the head at 3× the scanner's speed limit, farther than the "
+             "stand-off margin, by design) tests the margin: its stand-off is the startle "
+             "section's figure.</p>")
     return body
 
 
 # -------------------------------------------------------------------------------- robustness
-def _worst_safety(blocks: list[dict[str, Any]]) -> dict[str, Any] | None:
+def _worst_safety(blocks: list[tuple[str, dict[str, Any]]]) -> dict[str, Any] | None:
+    """The worst over (experiment, safety block)s; the stand-off outside the lunges."""
     if not blocks:
         return None
+    standoffs = [b["min_standoff_mm"] for e, b in blocks if e not in LUNGE_EXPERIMENTS]
+    bs = [b for _, b in blocks]
     return {
-        "max_axis_speed_mm_s": max(b["max_axis_speed_mm_s"] for b in blocks),
-        "workspace_exits": sum(b["workspace_exits"] for b in blocks),
-        "min_standoff_mm": min(b["min_standoff_mm"] for b in blocks),
-        "configured_min_standoff_mm": max(b["configured_min_standoff_mm"] for b in blocks),
-        "planner_errors": sum(b["planner_errors"] for b in blocks),
-        "safety_interventions": sum(b["safety_interventions"] for b in blocks),
+        "max_axis_speed_mm_s": max(b["max_axis_speed_mm_s"] for b in bs),
+        "workspace_exits": sum(b["workspace_exits"] for b in bs),
+        "min_standoff_mm": min(standoffs) if standoffs else None,
+        "configured_min_standoff_mm": max(b["configured_min_standoff_mm"] for b in bs),
+        "planner_errors": sum(b["planner_errors"] for b in bs),
+        "safety_interventions": sum(b["safety_interventions"] for b in bs),
     }
 
 
@@ -377,7 +397,7 @@ def robustness_rows(ctx: Context) -> list[dict[str, Any]]:
             for r, o in ctx.outcomes.items():
                 if r.variant == v and r.mode == mode:
                     if o.ok and o.metrics is not None and "safety" in o.metrics:
-                        blocks.append(o.metrics["safety"])
+                        blocks.append((r.experiment, o.metrics["safety"]))
                     elif not o.ok:
                         failed.append(r.experiment)
             if not blocks and not failed:
@@ -404,7 +424,8 @@ def robustness_rows(ctx: Context) -> list[dict[str, Any]]:
             row["startle_min_standoff_mm"] = sl.get("min_standoff_mm")
             w = _worst_safety(blocks)
             row["safety"] = w
-            row["safe"] = None if w is None else safety_ok(w)
+            row["safe"] = None if w is None else safety_ok(
+                w, standoff=w["min_standoff_mm"] is not None)
             row["failed"] = failed
             out.append(row)
     return out
@@ -434,7 +455,8 @@ def robustness(ctx: Context) -> str:
                    "min_standoff_mm", "planner_errors", "safety_interventions", "safety",
                    "failed runs"], rows, left=2)
     body += ('<p class="note">Safety: the worst over the plant and mode\'s runs (fastest axis, '
-             "exits and counts summed, closest approach).</p>")
+             "exits and counts summed, closest approach outside the startle's lunge, whose own "
+             "figure is startle_min_standoff_mm).</p>")
     return body
 
 
