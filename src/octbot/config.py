@@ -140,6 +140,36 @@ class ControlConfig:
     aligned_hold_s: float = _f(ge=0)
 
 
+# ------------------------------------------------------------------------------------- behaviour
+# Patient behaviour (issue 14, item 3; control/behaviour.py): a blink holds, a long closure, a head
+# turn or the face leaving withdraws. Our modes only, one switch each: the paper's three keep
+# Fig. 4 (a lost pupil drops to TrackEye), so that the experiments show the difference.
+@dataclass(frozen=True)
+class BehaviourConfig:
+    predictive: bool  # in mode predictive
+    compensated: bool  # in mode pupil+aiming+compensated
+    # the longest pupil loss held as a blink; longer is an eye closed, and withdraws (≤ 5 s: a
+    # longer hold beside an eye nobody sees is no hold but a scanner left at the face)
+    blink_max_s: float = _f(gt=0, le=5)
+    # the eye cameras' target eye within this of its place when the pupil was lost: a blink (the
+    # cornea moves little under the lid); beyond it the eye has moved and the pupil was lost to it
+    blink_eye_still_mm: float = _f(gt=0, le=20)
+    # a head turn: the inter-apex vector's yaw beyond this from its value at alignment
+    head_turn_deg: float = _f(gt=0, le=90)
+    head_turn_reference_frames: int = _f(ge=1, le=100)  # ... averaged over a camera's last frames
+    # ... or one eye out of a camera's view (the other in it) for this many frames in a row
+    eye_missing_frames: int = _f(ge=1, le=100)
+    # after a withdrawal: re-approach by itself once the patient is back (both eyes seen, the
+    # head within head_turn_deg) for reapproach_settle_s; false: the operator arms again
+    auto_reapproach: bool
+    reapproach_settle_s: float = _f(ge=0, le=60)
+
+    def applies(self, mode: str) -> bool:
+        return (mode == PREDICTIVE_MODE and self.predictive) or (
+            mode == COMPENSATED_MODE and self.compensated
+        )
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     workspace_min_mm: Vec3 = field(metadata=_IN_REACH)
@@ -538,6 +568,31 @@ class ImageSimConfig:
     motion_blur_max_subframes: int = _f(ge=1, le=64)
 
 
+# Patient behaviour in the simulator (sim/behaviour.py; values and sources in sim.toml)
+@dataclass(frozen=True)
+class BehaviourSimConfig:
+    # blinks: listed times (s from the run's start) and/or drawn at a rate from sim.seed
+    blink_times_s: tuple[float, ...] = field(metadata=bounds(ge=0, le=MAX_RUN_S))
+    blink_rate_per_min: float = _f(ge=0, le=120)
+    blink_duration_ms: float = _f(gt=0, le=2000)
+    blink_closing_fraction: float = _f(gt=0, le=0.9)
+    lid_covers_pupil_at: float = _f(gt=0, le=1)
+    cornea_shift_mm: Vec3 = field(metadata=bounds(ge=-5, le=5))
+    # long closures
+    closure_times_s: tuple[float, ...] = field(metadata=bounds(ge=0, le=MAX_RUN_S))
+    closure_s: float = _f(gt=0, le=60)
+    # head turns (yaw about the neck): out, held, back
+    head_turn_times_s: tuple[float, ...] = field(metadata=bounds(ge=0, le=MAX_RUN_S))
+    head_turn_deg: float = _f(ge=-90, le=90)
+    head_turn_speed_deg_s: float = _f(gt=0, le=1000)
+    head_turn_hold_s: float = _f(ge=0, le=60)
+    neck_pivot_mm: Vec3 = field(metadata=bounds(ge=-300, le=300))
+    eye_hidden_beyond_deg: float = _f(gt=0, le=90)
+    # the face leaving the cameras' view, and coming back
+    leave_times_s: tuple[float, ...] = field(metadata=bounds(ge=0, le=MAX_RUN_S))
+    away_s: float = _f(gt=0, le=600)
+
+
 @dataclass(frozen=True)
 class SimConfig:
     seed: int = _f(ge=0)
@@ -551,6 +606,7 @@ class SimConfig:
     eye_camera: EyeCameraConfig
     pupil_camera: PupilCameraConfig
     image: ImageSimConfig
+    behaviour: BehaviourSimConfig
 
 
 # ------------------------------------------------------------------------------------------- oct
@@ -1221,6 +1277,7 @@ class Config:
     ui: UiConfig
     rig: RigConfig
     record: RecordConfig
+    behaviour: BehaviourConfig
     source: str = field(default="<built-in>", compare=False)
 
     @property

@@ -98,7 +98,8 @@ class ControlStatus:
     interventions: int
     overruns: int
     planner_errors: int = 0  # cycles the trajectory planner failed and braking took over
-    hold: str | None = None  # why the approach holds this cycle (stand-off cross-check)
+    hold: str | None = None  # why the approach holds this cycle (stand-off cross-check, a blink)
+    withdrawal: str | None = None  # why the scanner withdraws (a head turn, the face gone, ...)
 
 
 @dataclass(frozen=True)

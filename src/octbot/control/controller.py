@@ -18,6 +18,16 @@ The safety supervisor then checks the command, and `accept()` takes back what ac
 The robot's feedback is judged by the fault policy (`control/faults.py`): a fault that persists
 latches and becomes the `fault` output, which withdraws until `clear_fault()`.
 
+The patient's behaviour (issue 14, item 3; control/behaviour.py), in our modes where [behaviour]
+enables it: a lost pupil while the eye cameras still see the target eye at its place is a blink —
+BlinkHold: the robot holds (no step toward the eye; the supervisor still applies), the galvos and
+the reference arm keep their last commands (the predictive estimate's aim frozen: under the lid
+the eye hardly moves, and an extrapolation over a 250 ms gap would drift with the last frames'
+velocity, for B-scans that are spoiled and re-acquired anyway); the pupil back within
+`behaviour.blink_max_s` resumes TrackPupil at once. A longer closure, a head turn or the face
+leaving withdraws (`withdrawal`: Recovery as if disarmed, until the patient is back or the
+operator arms again).
+
 The stand-off is guarded by two sensors, not one: every fresh pupil estimate (the pupil cameras look
 through the objective, so their depth is measured from the scanner itself) gives the corneal apex
 along x beside the eye cameras' estimate, and the nearer of the two bounds the approach. In
@@ -37,6 +47,7 @@ import numpy as np
 
 from octbot.config import AIMING_MODES, COMPENSATED_MODE, PREDICTIVE_MODE, Config
 from octbot.control.aiming import AimingCompensator
+from octbot.control.behaviour import BehaviourMonitor
 from octbot.control.estimator import EyeEstimator, Measurement
 from octbot.control.faults import FaultMonitor
 from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
@@ -75,6 +86,7 @@ class ControlOutput:
     error_mm: Vec | None  # the controller's own alignment error estimate (scanner frame)
     eye_x_mm: float | None  # the nearest cornea along x, for the stand-off check
     hold: str | None = None  # why the scanner holds its approach this cycle (None: it does not)
+    withdrawal: str | None = None  # why the scanner withdraws for the patient's behaviour
 
 
 # a measurement's variance on an axis it does not measure (mm²: (1 m)², no weight at all)
@@ -131,6 +143,12 @@ class Controller:
         self._pupil_depth: float | None = None
         self._robot_velocity = np.zeros(3)  # the eye velocity fed to the robot, low-passed
         self._modelling = c.mode == PREDICTIVE_MODE  # the scanner's model is fed (this cycle)
+        # the patient's behaviour (control/behaviour.py)
+        self.behaviour = BehaviourMonitor(cfg.behaviour)
+        self._hold_since: float | None = None
+        self._hold_place: Vec | None = None  # the target eye's moving average at the hold's start
+        self._last_target: tuple[float, Vec] | None = None  # the newest target eye estimate
+        self._last_aim: tuple[tuple[float, float], float] = ((0.0, 0.0), c.stage_neutral_mm)
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None, float | None]:
@@ -148,10 +166,13 @@ class Controller:
             seq, est = item
             if self._seen.get(cam) != seq:
                 self._seen[cam] = seq
+                self.behaviour.frame(cam, est)
                 target = est.eye(c.target_eye)
                 other = est.eye("right" if c.target_eye == "left" else "left")
                 target_ok = _finite(target)
                 if target_ok:
+                    if self._last_target is None or est.t_s >= self._last_target[0]:
+                        self._last_target = (est.t_s, np.asarray(target))
                     self.average.push(np.asarray(target))
                     if inp.mode == PREDICTIVE_MODE and not self._pupil_led(est.t_s):
                         self.estimator.add(Measurement(est.t_s, np.asarray(target), self._eye_var))
@@ -218,14 +239,32 @@ class Controller:
         use_pupil = inp.mode != "eye"
         pupil_near = p is not None and math.hypot(p[1], p[2]) <= c.pupil_near_mm
         armed = inp.armed and fault is None
+        judged = self.cfg.behaviour.applies(inp.mode)
+        withdrawal: str | None = None
+        hold_ok = False
+        if judged:
+            held_s = None if self._hold_since is None else inp.t_s - self._hold_since
+            withdrawal = self.behaviour.judge(
+                inp.t_s, armed=armed, eye_found=eye_found, held_s=held_s
+            )
+            hold_ok = withdrawal is None and p is None and self._eye_in_place(inp.t_s)
+        prev_state = self.state
         self.state = next_state(
             self.state,
-            armed=armed,
+            armed=armed and withdrawal is None,
             eye_found=eye_found,
             pupil_found=p is not None,
             pupil_near=pupil_near,
             use_pupil=use_pupil,
+            hold_ok=hold_ok,
         )
+        if self.state is TrackingState.BLINK_HOLD:
+            if prev_state is not TrackingState.BLINK_HOLD:
+                self._hold_since = inp.t_s
+        else:
+            self._hold_since = None
+        if judged and self.state is TrackingState.TRACK_PUPIL:
+            self.behaviour.engage()
         if self.state is TrackingState.RECOVERY and not eye_found:
             self.average.clear()  # stale samples must not steer the next approach
             self._reset_estimate()
@@ -254,6 +293,15 @@ class Controller:
                     setpoint = self._robot_setpoint(inp.t_s, setpoint)
                 if r_actual is not None:
                     error = setpoint - r_actual
+            case TrackingState.BLINK_HOLD:
+                # hold where the last command left the scanner; the aim as it was
+                assert self.trajectory.position_mm is not None
+                setpoint = self.trajectory.position_mm.copy()
+                galvo, stage = self._last_aim
+                assert self._hold_since is not None
+                hold = (
+                    f"blink: pupil lost {inp.t_s - self._hold_since:.2f} s, eye in place; holding"
+                )
             case TrackingState.TRACK_PUPIL:
                 assert p is not None and r_actual is not None
                 setpoint = pupil_setpoint(r_actual, p, c.kp)
@@ -285,9 +333,13 @@ class Controller:
 
         if self.state is not TrackingState.TRACK_PUPIL:
             self._disagree_since = None
+        else:
+            self._last_aim = (galvo, stage)
         aligned = self._aligned(inp.t_s, error, inp.mode)
         target = self.supervisor.allowed_target(setpoint, nearest_x)
         proposed = self.trajectory.next(target)
+        if self.state is TrackingState.BLINK_HOLD:
+            proposed = self.trajectory.no_advance_x(proposed)
         return ControlOutput(
             command=Command(proposed, galvo, stage),
             state=self.state,
@@ -299,7 +351,22 @@ class Controller:
             error_mm=error,
             eye_x_mm=nearest_x,
             hold=hold,
+            withdrawal=withdrawal,
         )
+
+    def _eye_in_place(self, t_s: float) -> bool:
+        """The eye cameras' newest estimate of the target eye, fresh and within
+        `behaviour.blink_eye_still_mm` of the eye's moving average when the pupil was lost (taken
+        then, at the hold's start): a blink, not an eye that moved away."""
+        last = self._last_target
+        if last is None or t_s - last[0] > self.cfg.control.eye_lost_after_s:
+            return False
+        if self.state is not TrackingState.BLINK_HOLD or self._hold_place is None:
+            self._hold_place = self.average.mean()
+        place = self._hold_place
+        if place is None:
+            return False
+        return float(np.linalg.norm(last[1] - place)) <= self.cfg.behaviour.blink_eye_still_mm
 
     # ---------------------------------------------------------------------- mode predictive
     def _reset_estimate(self) -> None:

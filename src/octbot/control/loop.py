@@ -453,6 +453,13 @@ class ControlLoop:
         if out is not None and out.fault is not None and out.fault != self.ops.fault:
             self._report(out.fault)  # a fault the controller latched itself (robot feedback)
             self.ops.latch_fault(out.fault)
+        if (
+            out is not None
+            and out.withdrawal is not None
+            and not self.controller.cfg.behaviour.auto_reapproach
+        ):
+            # a withdrawal for the patient's behaviour is a disarm: the operator arms again
+            self.ops.withdraw()
         return out
 
     def _publish(self, out: ControlOutput, now: float) -> ControlStatus:
@@ -473,6 +480,7 @@ class ControlLoop:
             overruns=self.stats.missed,
             planner_errors=self.controller.planner_errors,
             hold=out.hold,
+            withdrawal=out.withdrawal,
         )
         self.state.control.put(status, now)
         return status

@@ -95,6 +95,19 @@ class TrajectoryGenerator:
         self._next_accel_mm_s2 = np.zeros(3)
         return self.position_mm.copy()
 
+    def no_advance_x(self, proposed_mm: Vec) -> Vec:
+        """`proposed_mm` with no step along +x (toward the patient) from the last command: a hold
+        (control/behaviour.py) brakes an approach at once rather than over Ruckig's stopping
+        distance, and the trajectory goes on from rest along x."""
+        assert self.position_mm is not None, "reset() first"
+        if proposed_mm[0] <= self.position_mm[0]:
+            return proposed_mm
+        out = proposed_mm.copy()
+        out[0] = self.position_mm[0]
+        self._next_velocity_mm_s[0] = 0.0
+        self._next_accel_mm_s2[0] = 0.0
+        return out
+
     def _snap(self, target_mm: list[float]) -> None:
         p, v, a = self.position_mm, self.velocity_mm_s, self.acceleration_mm_s2
         assert p is not None

@@ -23,7 +23,7 @@ from octbot.daemon import Daemon
 from octbot.sim.world import SimWorld, scan_errors
 from octbot.state import ControlStatus
 
-STATES = ("Recovery", "TrackEye", "TrackPupil")
+STATES = ("Recovery", "TrackEye", "TrackPupil", "BlinkHold")
 
 
 @dataclass

@@ -15,7 +15,7 @@ from octbot.experiments.harness import STATES
 
 
 def _state_band(ax: Any, t: np.ndarray, state: np.ndarray) -> None:
-    colours = {0: "#f4cccc", 1: "#fff2cc", 2: "#d9ead3"}
+    colours = {0: "#f4cccc", 1: "#fff2cc", 2: "#d9ead3", 3: "#cfe2f3"}
     if len(t) == 0:
         return
     start = 0
@@ -101,7 +101,8 @@ def runs_plot(
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     handles = [
-        plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.5) for c in ("#f4cccc", "#fff2cc", "#d9ead3")
+        plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.5)
+        for c in ("#f4cccc", "#fff2cc", "#d9ead3", "#cfe2f3")
     ]
     fig.legend(handles, STATES, loc="upper right", fontsize=8, title="state")
     fig.suptitle(title)

@@ -321,7 +321,9 @@ class SimEyeCamera(SimDevice):
         out: dict[str, Vec | None] = {}
         for eye in ("left", "right"):
             p = np.mean([head.apex_mm(eye, float(t)) for t in ts], axis=0)
-            if head.present and self.sees(p):
+            t_mid = float(ts[len(ts) // 2])
+            visible = head.in_view(t_mid) and not head.eye_hidden(eye, t_mid)
+            if visible and self.sees(p):
                 out[eye] = p + self._bias.at(p) + self._rng.normal(size=3) * self._sigma
             else:
                 out[eye] = None
@@ -392,7 +394,10 @@ class SimPupilCameras(SimDevice):
         await self.clock.sleep_until(t_start_s + exposure_s)
         with w.lock:
             focal = 0.5 * (focal_start + self._focal(t_start_s + exposure_s))
-            if not w.head.present:
+            t_mid = t_start_s + 0.5 * exposure_s
+            if not w.head.in_view(t_mid) or w.head.pupil_covered(t_mid):
+                return None  # no face, or the lid over the pupil (sim/behaviour.py)
+            if w.head.eye_hidden(w.target_eye, t_mid):
                 return None
             ts = _exposure_times(t_start_s, exposure_s)
             pupil = np.mean([w.head.pupil_mm(w.target_eye, float(t)) for t in ts], axis=0)

@@ -19,6 +19,7 @@ import numpy as np
 
 from octbot.config import Config
 from octbot.sim import motion
+from octbot.sim.behaviour import Behaviour
 from octbot.sim.plants import GalvoPlant, RobotPlant, StagePlant
 from octbot.state import Vec
 
@@ -40,6 +41,7 @@ class Mannequin:
         self.apex_to_pupil_mm = apex_to_pupil_mm
         self.profile = profile
         self.present = True  # False once the patient has left
+        self.behaviour = Behaviour()  # blinks, head turns, the face leaving (sim/behaviour.py)
 
     def point_mm(self, offset_mm: Vec, t_s: float) -> Vec:
         """Where the head's point `offset_mm` (from its reference point, at rest) is at `t_s`. A
@@ -47,18 +49,34 @@ class Mannequin:
         each point by its own displacement; the others translate the head as a whole."""
         rigid = getattr(self.profile, "point_displacement_mm", None)
         d = self.profile.displacement_mm(t_s) if rigid is None else rigid(t_s, offset_mm)
-        return self.position_mm + offset_mm + d
+        return self.behaviour.move(self.position_mm + offset_mm + d, offset_mm, t_s)
+
+    def _eye_offset(self, eye: str) -> Vec:
+        side = -1.0 if eye == "left" else 1.0
+        return np.array([0.0, side * self.half_ipd_mm, 0.0])
+
+    def in_view(self, t_s: float) -> bool:
+        """The face before the cameras: the patient has not left, for good or for a while."""
+        return self.present and self.behaviour.present(t_s)
+
+    def eye_hidden(self, eye: str, t_s: float) -> bool:
+        """`eye` turned away from the eye cameras by a head turn (sim/behaviour.py)."""
+        return self.behaviour.hidden(self._eye_offset(eye), t_s)
+
+    def pupil_covered(self, t_s: float) -> bool:
+        """The lid over the pupil (a blink, the eye kept closed)."""
+        return self.behaviour.covered(t_s)
 
     def apex_mm(self, eye: str, t_s: float) -> Vec:
         """Corneal apex of `eye` ('left' is the patient's left: −y, as the head faces −x)."""
-        side = -1.0 if eye == "left" else 1.0
-        return self.point_mm(np.array([0.0, side * self.half_ipd_mm, 0.0]), t_s)
+        return self.point_mm(self._eye_offset(eye), t_s) + self.behaviour.cornea_shift(t_s)
 
     def pupil_mm(self, eye: str, t_s: float) -> Vec:
         """The apparent pupil's centre, `apex_to_pupil_mm` behind the apex along the eye's axis
         (the head's rotation turns that axis with it)."""
         side = -1.0 if eye == "left" else 1.0
-        return self.point_mm(np.array([self.apex_to_pupil_mm, side * self.half_ipd_mm, 0.0]), t_s)
+        offset = np.array([self.apex_to_pupil_mm, side * self.half_ipd_mm, 0.0])
+        return self.point_mm(offset, t_s) + self.behaviour.cornea_shift(t_s)
 
 
 class SimWorld:
@@ -75,6 +93,7 @@ class SimWorld:
             cfg.sim.head.apex_to_pupil_mm,
             profile,
         )
+        self.head.behaviour = Behaviour.from_config(cfg.sim.behaviour, cfg.sim.seed)
         self.robot = RobotPlant(cfg.sim.robot, np.array(cfg.control.recovery_mm), self.rngs[1])
         self.galvo = GalvoPlant(cfg.sim.galvo, cfg.scan.bscan_s)
         self.stage = StagePlant(cfg.sim.ref_arm, cfg.control.stage_neutral_mm)

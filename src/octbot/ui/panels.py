@@ -136,6 +136,11 @@ def health_html(snap: Snapshot, rates: dict[str, float]) -> str:
             f'<p style="font-size:0.85em;margin:0;color:{ESTOP_CSS}">approach held: '
             f"{html.escape(snap.control.hold)}</p>"
         )
+    if snap.control is not None and snap.control.withdrawal:
+        loop += (
+            f'<p style="font-size:0.85em;margin:0;color:{ESTOP_CSS}">withdrawn: '
+            f"{html.escape(snap.control.withdrawal)}</p>"
+        )
     if snap.interventions:
         items = "".join(
             f"<li>t={t:.2f} s: {html.escape(w)}</li>" for t, w in reversed(snap.interventions)
