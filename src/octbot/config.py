@@ -163,6 +163,11 @@ class BehaviourConfig:
     # head within head_turn_deg) for reapproach_settle_s; false: the operator arms again
     auto_reapproach: bool
     reapproach_settle_s: float = _f(ge=0, le=60)
+    # spoiled B-scans (the control status not TrackPupil) are re-acquired after the volume's last
+    # slot, with this many before each spoiled run (the status learns of a lid late), at most
+    # `reacquire_max_fraction` of the volume more (past it the volume is incomplete)
+    reacquire_margin_bscans: int = _f(ge=0, le=64)
+    reacquire_max_fraction: float = _f(ge=0, le=4)
 
     def applies(self, mode: str) -> bool:
         return (mode == PREDICTIVE_MODE and self.predictive) or (
@@ -591,6 +596,8 @@ class BehaviourSimConfig:
     # the face leaving the cameras' view, and coming back
     leave_times_s: tuple[float, ...] = field(metadata=bounds(ge=0, le=MAX_RUN_S))
     away_s: float = _f(gt=0, le=600)
+    # the experiment `behaviour`: its blinks' durations, in turn
+    experiment_blink_durations_ms: tuple[float, ...] = field(metadata=bounds(gt=0, le=2000))
 
 
 @dataclass(frozen=True)

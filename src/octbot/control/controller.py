@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,6 +90,8 @@ class ControlOutput:
     withdrawal: str | None = None  # why the scanner withdraws for the patient's behaviour
 
 
+# the eye's place for a blink hold: a camera's last frames averaged (≈0.2 s at 19 fps)
+PLACE_FRAMES = 4
 # a measurement's variance on an axis it does not measure (mm²: (1 m)², no weight at all)
 UNMEASURED_VAR = 1e6
 LATERAL = np.array([0.0, 1.0, 1.0])
@@ -146,8 +149,10 @@ class Controller:
         # the patient's behaviour (control/behaviour.py)
         self.behaviour = BehaviourMonitor(cfg.behaviour)
         self._hold_since: float | None = None
-        self._hold_place: Vec | None = None  # the target eye's moving average at the hold's start
-        self._last_target: tuple[float, Vec] | None = None  # the newest target eye estimate
+        # per eye camera (each has its own bias): its last target eye estimates, and their mean
+        # when the hold began (the eye's place)
+        self._recent_target: dict[int, deque[tuple[float, Vec]]] = {}
+        self._hold_place: dict[int, Vec] | None = None
         self._last_aim: tuple[tuple[float, float], float] = ((0.0, 0.0), c.stage_neutral_mm)
 
     # ------------------------------------------------------------------------------ inputs
@@ -171,8 +176,8 @@ class Controller:
                 other = est.eye("right" if c.target_eye == "left" else "left")
                 target_ok = _finite(target)
                 if target_ok:
-                    if self._last_target is None or est.t_s >= self._last_target[0]:
-                        self._last_target = (est.t_s, np.asarray(target))
+                    recent = self._recent_target.setdefault(cam, deque(maxlen=PLACE_FRAMES))
+                    recent.append((est.t_s, np.asarray(target)))
                     self.average.push(np.asarray(target))
                     if inp.mode == PREDICTIVE_MODE and not self._pupil_led(est.t_s):
                         self.estimator.add(Measurement(est.t_s, np.asarray(target), self._eye_var))
@@ -355,18 +360,25 @@ class Controller:
         )
 
     def _eye_in_place(self, t_s: float) -> bool:
-        """The eye cameras' newest estimate of the target eye, fresh and within
-        `behaviour.blink_eye_still_mm` of the eye's moving average when the pupil was lost (taken
-        then, at the hold's start): a blink, not an eye that moved away."""
-        last = self._last_target
-        if last is None or t_s - last[0] > self.cfg.control.eye_lost_after_s:
-            return False
+        """Each eye camera's newest estimate of the target eye within
+        `behaviour.blink_eye_still_mm` of that camera's mean of its last frames when the pupil
+        was lost (taken then, at the hold's start), and at least one of them fresh: a blink, not
+        an eye that moved away. Per camera, because each camera's bias is its own (Table I:
+        0.6–0.8 mm axially), which a mean over both would mix into the comparison."""
         if self.state is not TrackingState.BLINK_HOLD or self._hold_place is None:
-            self._hold_place = self.average.mean()
-        place = self._hold_place
-        if place is None:
-            return False
-        return float(np.linalg.norm(last[1] - place)) <= self.cfg.behaviour.blink_eye_still_mm
+            self._hold_place = {
+                cam: np.mean([x for _, x in q], axis=0)
+                for cam, q in self._recent_target.items() if q
+            }
+        fresh = False
+        for cam, place in self._hold_place.items():
+            t_last, last = self._recent_target[cam][-1]
+            if t_s - t_last > self.cfg.control.eye_lost_after_s:
+                continue
+            fresh = True
+            if float(np.linalg.norm(last - place)) > self.cfg.behaviour.blink_eye_still_mm:
+                return False
+        return fresh
 
     # ---------------------------------------------------------------------- mode predictive
     def _reset_estimate(self) -> None:

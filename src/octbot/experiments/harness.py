@@ -44,6 +44,10 @@ class Trace:
     state: list[int] = field(default_factory=list)
     planner_errors: list[int] = field(default_factory=list)  # the controller's running counts
     interventions: list[int] = field(default_factory=list)
+    # the patient's behaviour (sim/behaviour.py): truth, a B-scan then images no cornea (the lid,
+    # a turned head, no face); and the controller's status: withdrawn for it
+    spoiled: list[bool] = field(default_factory=list)
+    withdrawn: list[bool] = field(default_factory=list)
 
     # where the robot is simulated in another process (sim-robot): its truth, and the geometry
     # that turns it into the errors (set by the Session; not a trace column)
@@ -181,10 +185,12 @@ class Session:
                 tr.apex_mm.append(apexes[eye])
                 tr.standoff_mm.append(float(nearest_x - nominal[0]))
                 tr.nearest_apex_x_mm.append(float(nearest_x))
+                tr.spoiled.append(w.head.behaviour.spoiled(t))
             s = self.status
             tr.state.append(STATES.index(s.state) if s is not None else 0)
             tr.planner_errors.append(s.planner_errors if s is not None else 0)
             tr.interventions.append(s.interventions if s is not None else 0)
+            tr.withdrawn.append(s is not None and s.withdrawal is not None)
             if self.progress is not None and t - last_progress >= 0.1:
                 self.progress.update(t - last_progress)
                 last_progress = t

@@ -15,11 +15,14 @@ from typing import Any
 from octbot import config
 from octbot.clock import run_virtual
 from octbot.config import MODES, Config, ConfigError
+from octbot.experiments import behaviour as behaviour_protocol
 from octbot.experiments import oct_volumes, plots, protocols
 from octbot.experiments.harness import real_time, volume_duration_s
 from octbot.sim import motion
 
-NAMES = ("tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep")
+NAMES = (
+    "tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep", "behaviour"
+)
 
 
 def run(
@@ -59,6 +62,8 @@ def run(
             result, data = execute(protocols.startle(cfg, mode))
         case "sweep":
             result, data = execute(protocols.sweep(cfg, mode))
+        case "behaviour":
+            result, data = execute(behaviour_protocol.behaviour(cfg, mode))
     # where it ran: virtual time (deterministic for a seed) or the real clock through the
     # protocol twins (not deterministic: the machine's timing enters)
     result["clock"] = "real (protocol twins)" if real else "virtual"
