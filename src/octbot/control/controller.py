@@ -252,7 +252,14 @@ class Controller:
             withdrawal = self.behaviour.judge(
                 inp.t_s, armed=armed, eye_found=eye_found, held_s=held_s
             )
-            hold_ok = withdrawal is None and p is None and self._eye_in_place(inp.t_s)
+            # a blink is the tracker reporting no pupil, frame after frame; a tracker gone
+            # silent is a failed device, not a blink (Fig. 4's rule then: TrackEye)
+            no_pupil = (
+                inp.pupil is not None
+                and not inp.pupil[1].found
+                and inp.t_s - inp.pupil[1].t_s <= c.pupil_lost_after_s
+            )
+            hold_ok = withdrawal is None and no_pupil and self._eye_in_place(inp.t_s)
         prev_state = self.state
         self.state = next_state(
             self.state,
