@@ -26,14 +26,14 @@ from octbot.state import EyeEstimate
 
 def yaw_deg(est: EyeEstimate) -> float | None:
     """The inter-apex vector's yaw (left apex to right apex, in the x–y plane; 0 when the face is
-    square to the robot's x axis), or None unless both apices are seen."""
+    square to the robot's x axis, positive about +z), or None unless both apices are seen."""
     if est.left_mm is None or est.right_mm is None:
         return None
     d = est.right_mm - est.left_mm
     dx, dy = float(d[0]), float(d[1])
     if not (math.isfinite(dx) and math.isfinite(dy)) or dx == dy == 0.0:
         return None
-    return math.degrees(math.atan2(dx, dy))
+    return math.degrees(math.atan2(-dx, dy))
 
 
 class BehaviourMonitor:
