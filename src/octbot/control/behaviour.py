@@ -10,7 +10,8 @@ needed"). Pure: it sees only timestamped estimates, never the simulator.
 - An eye closed for longer: a blink hold that outlasts `blink_max_s` (the controller's timer).
 
 Each of these latches a withdrawal (the controller goes to Recovery as if disarmed). It is cleared
-by the operator (disarming: arming again starts anew) or, with `auto_reapproach`, once the patient
+by the operator (arming again starts anew; without `auto_reapproach` the control loop disarms on
+a withdrawal, so that arming is needed) or, with `auto_reapproach`, once the patient
 has been back for `reapproach_settle_s`: the target eye found, every camera seeing both eyes, the
 head within `head_turn_deg` of its yaw at alignment.
 """
@@ -46,6 +47,7 @@ class BehaviourMonitor:
         self.withdrawal: str | None = None  # the latched reason
         self._back_since: float | None = None
         self.withdrawals = 0  # latched over the run
+        self._armed = False
 
     # ----------------------------------------------------------------------------- inputs
     def frame(self, cam: int, est: EyeEstimate) -> None:
@@ -84,10 +86,13 @@ class BehaviourMonitor:
     ) -> str | None:
         """The withdrawal in force this cycle (None: none). `held_s`: how long the scanner has
         held for a blink so far (None: it does not hold)."""
+        rearmed = armed and not self._armed
+        self._armed = armed
         if not armed:
-            # disarmed is Recovery already; arming again starts anew
+            # disarmed is Recovery already; the reason stays shown until the operator arms again
+            return self.withdrawal
+        if rearmed:  # arming again starts anew
             self.withdrawal, self.reference, self._back_since = None, None, None
-            return None
         if self.withdrawal is not None:
             back = eye_found and bool(self._both) and all(self._both.values()) and (
                 self._turn() is None
