@@ -404,3 +404,23 @@ def test_bscans_of_the_lid_show_no_apex(cfg: config.Config) -> None:
     assert v["bscans_on_lid"] == 40
     assert v["apex_fraction"] == pytest.approx(1 - 40 / n, abs=1e-4)
     assert not v["stable"]
+
+
+def test_the_rendered_pupil_camera_draws_the_patients_lid(cfg: config.Config) -> None:
+    """Image sensors: the inline camera's frame shows the pupil with the lid open and none while
+    the behaviour's blink holds the lid shut."""
+    from octbot.sim.rendered_cameras import PupilScene
+    from octbot.tracking.pupil import detect_pupil
+
+    cfg = _aligned_cfg(cfg)
+    world = SimWorld(cfg)
+    world.head.behaviour = _behaviour(cfg, blink_times_s=(1.0,))
+    b = cfg.sim.behaviour
+    t_shut = 1.0 + b.blink_closing_fraction * b.blink_duration_ms * 1e-3
+    scene = PupilScene(world, cfg.sim.image, world.rng(4))
+    px_per_mm = scene.inline.intrinsics.fx_px / cfg.control.working_distance_mm
+    exposure = cfg.sim.pupil_camera.inline_exposure_ms * 1e-3
+    shut = scene.prepare("inline", t_shut, exposure)()
+    open_ = scene.prepare("inline", 0.5, exposure)()
+    assert detect_pupil(open_, px_per_mm) is not None
+    assert detect_pupil(shut, px_per_mm) is None

@@ -217,7 +217,7 @@ class RenderedEyeCamera(RenderedCamera):
         w = self.world
         with w.lock:
             w.advance(t_s)
-            present = w.head.present
+            present = w.head.in_view(t_s)  # sim/behaviour.py: the face may be away a while
             robot = w.robot.position_mm
 
         def head_at(tau: float) -> Array | None:
@@ -274,11 +274,12 @@ class PupilScene:
         w = self.world
         with w.lock:
             w.advance(t_s)
-            present = w.head.present
+            present = w.head.in_view(t_s)
             focal = w.focal_point_mm()
             v = self._scanner_velocity(t_s)
-        look = EyeAppearance(self.look.yaw_deg, self.look.pitch_deg,
-                             max(self.look.closure, blink_closure(t_s, self.icfg)))
+            # the lid: the image config's periodic blink, or the patient's (sim/behaviour.py)
+            lid = max(blink_closure(t_s, self.icfg), w.head.behaviour.lid_closure(t_s))
+        look = EyeAppearance(self.look.yaw_deg, self.look.pitch_deg, max(self.look.closure, lid))
 
         def apices_at(tau: float) -> list[Array]:
             if not present:
