@@ -246,7 +246,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 # the experiments' names (experiments.runner.NAMES; kept here so that `--help` imports no plots)
-EXPERIMENTS = ("tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep")
+EXPERIMENTS = (
+    "tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep", "axial",
+)
 
 
 # ---------------------------------------------------------------------------------------- bench

@@ -135,6 +135,16 @@ class ControlConfig:
     # from the write to the offset / the stage's position being in effect
     predictive_galvo_lead_ms: float = _f(ge=0, le=100)
     predictive_stage_lead_ms: float = _f(ge=0, le=200)
+    # the OCT's axial measurement of the apex (issue 14 item 2; state.apex, oct/apex.py) fused as
+    # the estimate's x, with this noise (1σ, µm; 1 mm would be no better than the pupil tracker);
+    # while it found the apex within `predictive_oct_lost_after_s`, the x axis takes the jerk
+    # density `predictive_oct_jerk_psd_mm2_s5` (control/oct_axial.py)
+    predictive_oct_axial: bool
+    predictive_oct_noise_um: float = _f(gt=0, le=1000)
+    predictive_oct_lost_after_s: float = _f(gt=0, le=1)
+    predictive_oct_jerk_psd_mm2_s5: float = _f(gt=0, le=1e12)
+    # an apex farther than this from the estimate is another surface, not fused
+    predictive_oct_gate_mm: float = _f(gt=0, le=10)
     aligned_tolerance_mm: float = _f(gt=0)
     aligned_axial_tolerance_mm: float = _f(gt=0)
     aligned_hold_s: float = _f(ge=0)
@@ -381,6 +391,19 @@ class RefArmSimConfig:
 
 
 @dataclass(frozen=True)
+class OctApexSimConfig:
+    """The in-loop OCT apex source of virtual time (sim/oct_apex.py): a small B-scan synthesized
+    and processed through the real pipeline at the live cross's cadence."""
+
+    enabled: bool
+    ascans: int = _f(ge=8, le=512)  # A-scans of the small B-scan (the cross's centre only)
+    line_mm: float = _f(gt=0, le=12)  # its length, centred on the beam
+    every_n_bscans: int = _f(ge=1, le=100)  # one of this many of the cross's B-scan slots
+    acquisition_ms: float = _f(gt=0, le=100)  # the live B-scan's active time (its mid-time: t_s)
+    processing_latency_ms: float = _f(ge=0, le=200)  # from its end to the measurement published
+
+
+@dataclass(frozen=True)
 class ScannerConfig:
     working_distance_mm: float = _f(ge=20, le=300)  # as control.working_distance_mm
     depth_window_mm: float = _f(gt=0)
@@ -551,6 +574,7 @@ class SimConfig:
     eye_camera: EyeCameraConfig
     pupil_camera: PupilCameraConfig
     image: ImageSimConfig
+    oct_apex: OctApexSimConfig
 
 
 # ------------------------------------------------------------------------------------------- oct
@@ -666,6 +690,18 @@ class OctConfig:
     dispersion_c2_rad: float = _f(ge=-1000, le=1000)
     dispersion_c3_rad: float = _f(ge=-1000, le=1000)
     window: WindowName
+    # the apex's axial measurement from live B-scans (oct/apex.py): the window depth of the focal
+    # plane with the reference arm at control.stage_neutral_mm (a calibration; ≤ the window), the
+    # half-span about the beam over which the surface is fitted, the surface's margin over noise
+    apex_focus_depth_mm: float = _f(ge=0, le=50)
+    apex_half_width_mm: float = _f(gt=0, le=15)
+    apex_margin_db: float = _f(gt=0, le=100)
+    # the brightest of the fitted surface's pixels at least this (dB, as display_*_db): the
+    # apex's specular reflex, not the iris or the lens
+    apex_min_peak_db: float = _f(ge=-200, le=200)
+    # a B-scan's measurement waits at most this for the stage's next read-back after it (then it
+    # extrapolates from the last two)
+    apex_stage_wait_ms: float = _f(ge=0, le=1000)
     # rolling background over this many B-scans (assumed; 4096 is a whole large volume)
     background_bscans: int = _f(ge=1, le=4096)
     # display range of the uint8 B-scans: 20·log10|A-scan| in dB re one ADC count of fringe
@@ -874,6 +910,12 @@ class ExperimentsConfig:
     oct_volumes: bool
     oct_ascans: int = _f(ge=8, le=4096)
     oct_bscan_stride: int = _f(ge=1, le=512)
+    # `octbot experiment axial` (experiments/axial.py): Table I's protocol for the axial estimate
+    # of mode predictive, in the loop: steps of the head along x, each held, sampled in its hold
+    axial_step_mm: float = _f(gt=0, le=10)
+    axial_steps: int = _f(ge=2, le=20)
+    axial_hold_s: float = _f(gt=0, le=10)
+    axial_samples: int = _f(ge=2, le=10_000)
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ import numpy as np
 from octbot.clock import DAEMON_PRIORITY, Clock, enter_realtime, restore_policy, thread_policy
 from octbot.config import (
     MODES,
+    PREDICTIVE_MODE,
     AlazarBackend,
     Config,
     DaqmxGalvoBackend,
@@ -308,7 +309,19 @@ def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
         # The engine paces itself on the real clock; in virtual time (experiments, tests) the
         # experiments synthesise their volumes from the recorded run instead.
         rig.oct = _build_oct(cfg, clock, state, rig, sim_world)  # type: ignore[assignment]
+    elif _sim_apex(cfg, clock):
+        # virtual time has no OCT engine: the apex measurement of its live cross is made in the
+        # loop (sim/oct_apex.py), for mode predictive's axial fusion only (costly in wall time)
+        from octbot.sim.oct_apex import SimApexSource
+
+        rig.helpers.append(SimApexSource(sim_world(), clock))
     return rig
+
+
+def _sim_apex(cfg: Config, clock: Clock) -> bool:
+    c = cfg.control
+    return (clock.virtual and cfg.sim.oct_apex.enabled and isinstance(cfg.rig.digitizer, SimBackend)
+            and c.mode == PREDICTIVE_MODE and c.predictive_oct_axial)
 
 
 @dataclass

@@ -66,6 +66,25 @@ class PupilEstimate:
 
 
 @dataclass(frozen=True)
+class ApexMeasurement:
+    """The OCT's axial measurement of the corneal apex from one live B-scan (oct/apex.py): `t_s` is
+    the B-scan's acquisition mid-time; `distance_mm` the axial distance from the scanner (the
+    robot's tool point, as the OCT sees it: the true one) to the apex, from the apex's depth in the
+    window (`depth_mm`) and the reference arm's read-back at `t_s` (`stage_mm`). `found` is False
+    when the B-scan shows no usable surface (out of the window, no eye, a blink): then the other
+    fields are nan."""
+
+    t_s: float
+    found: bool
+    distance_mm: float
+    depth_mm: float
+    stage_mm: float
+    # how far the stage moved between the read-backs it was interpolated from: between two polls
+    # it moves in a burst after each command, so it lay anywhere within that span at `t_s`
+    stage_span_mm: float = 0.0
+
+
+@dataclass(frozen=True)
 class GalvoState:
     """Lateral aiming offset (y, z) at the focal plane that the galvos apply, in mm."""
 
@@ -222,7 +241,9 @@ class SharedState:
     eye_right: Slot[EyeEstimate] = field(default_factory=lambda: Slot("eye_right"))
     pupil: Slot[PupilEstimate] = field(default_factory=lambda: Slot("pupil"))
     galvo: Slot[GalvoState] = field(default_factory=lambda: Slot("galvo"))
-    stage: Slot[StageState] = field(default_factory=lambda: Slot("stage"))
+    # a short history: the OCT's apex measurement takes the stage's read-back at its B-scan's time
+    stage: Slot[StageState] = field(default_factory=lambda: Slot("stage", history=8))
+    apex: Slot[ApexMeasurement] = field(default_factory=lambda: Slot("apex"))
     control: Slot[ControlStatus] = field(default_factory=lambda: Slot("control", history=2500))
     # a short history for the recorder, which reads it every record.poll_period_s: a volume's
     # B-scans come faster than one per poll, and each one is kept

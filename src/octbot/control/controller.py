@@ -40,11 +40,12 @@ from octbot.control.aiming import AimingCompensator
 from octbot.control.estimator import EyeEstimator, Measurement
 from octbot.control.faults import FaultMonitor
 from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
+from octbot.control.oct_axial import OctAxial
 from octbot.control.predictor import ScannerPredictor
 from octbot.control.safety import Command, SafetySupervisor
 from octbot.control.state_machine import TrackingState, next_state
 from octbot.control.trajectory import TrajectoryGenerator
-from octbot.state import EyeEstimate, PupilEstimate, RobotFeedback, Vec
+from octbot.state import ApexMeasurement, EyeEstimate, PupilEstimate, RobotFeedback, Vec
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,8 @@ class ControlInput:
     # how late the loop woke for this cycle: feedback that aged while the loop itself stalled
     # is the loop's delay (its watchdog's business), not the robot's
     loop_late_s: float = 0.0
+    # the OCT's axial measurement of the apex (mode predictive only): (sequence number, sample)
+    apex: tuple[int, ApexMeasurement] | None = None
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,7 @@ class Controller:
         self._pupil_depth: float | None = None
         self._robot_velocity = np.zeros(3)  # the eye velocity fed to the robot, low-passed
         self._modelling = c.mode == PREDICTIVE_MODE  # the scanner's model is fed (this cycle)
+        self.oct_axial = OctAxial(c)  # the OCT's apex depth into the estimate (issue 14 item 2)
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None, float | None]:
@@ -230,6 +234,13 @@ class Controller:
             self.average.clear()  # stale samples must not steer the next approach
             self._reset_estimate()
         predictive = inp.mode == PREDICTIVE_MODE
+        # the OCT's apex only while the beam is on the pupil (aimed near the apex): elsewhere a
+        # B-scan's first surface is the sclera, the iris or the lens
+        if (predictive and pupil_near and robot_ok and inp.apex is not None
+                and self.estimator.initialized):
+            self.oct_axial.take(inp.apex, self.estimator, self._scanner_at, robot)  # type: ignore[arg-type]
+        if predictive:
+            self.oct_axial.tune(self.estimator, inp.t_s)
         if predictive and pupil_near and robot_ok:
             self._take_pupil(inp, p, robot)  # type: ignore[arg-type]
 
@@ -304,6 +315,7 @@ class Controller:
     # ---------------------------------------------------------------------- mode predictive
     def _reset_estimate(self) -> None:
         self.estimator.reset()
+        self.oct_axial.reset()
         self._pupil_fed_seq = None
         self._pupil_fed_t = None
         self._pupil_depth = None
@@ -392,6 +404,18 @@ class Controller:
             for i in axes:
                 out[i] = aim[i]
         return out
+
+    def axial_estimate_mm(self, t_s: float) -> float | None:
+        """The apex relative to the focal point along x at `t_s` as mode predictive estimates it
+        (the eye's estimate against the scanner's prediction): what the reference arm nulls.
+        None outside the mode or before its estimate starts."""
+        if not self._modelling:
+            return None
+        eye = self.estimator.predict(t_s, order=2)
+        scanner = self.scanner.predict(t_s)
+        if eye is None or scanner is None:
+            return None
+        return float(eye[0][0] - self._standoff[0] - scanner[0])
 
     def _crosscheck(self, t_s: float, apex_x: float, camera_x: float | None) -> str | None:
         """The pupil cameras' apex against the eye cameras' cornea (both along x, robot frame): a

@@ -160,6 +160,7 @@ def snapshot(
         mode=mode,
         fault=fault,
         loop_late_s=late_s,
+        apex=_stamped(state.apex.latest),  # type: ignore[arg-type]
     )
 
 

@@ -19,7 +19,7 @@ from octbot.experiments import oct_volumes, plots, protocols
 from octbot.experiments.harness import real_time, volume_duration_s
 from octbot.sim import motion
 
-NAMES = ("tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep")
+NAMES = ("tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep", "axial")
 
 
 def run(
@@ -59,6 +59,10 @@ def run(
             result, data = execute(protocols.startle(cfg, mode))
         case "sweep":
             result, data = execute(protocols.sweep(cfg, mode))
+        case "axial":  # mode predictive's axial estimate, OCT fused and not (experiments/axial.py)
+            from octbot.experiments import axial
+
+            result, data = execute(axial.axial(cfg))
     # where it ran: virtual time (deterministic for a seed) or the real clock through the
     # protocol twins (not deterministic: the machine's timing enters)
     result["clock"] = "real (protocol twins)" if real else "virtual"
@@ -72,6 +76,8 @@ def run(
         plots.startle_plot(out_dir / "startle.png", data, result)
     elif name == "sweep":
         plots.sweep_plot(out_dir / "sweep.png", result)
+    elif name == "axial":
+        pass  # its figures are the JSON's
     else:
         plots.runs_plot(
             out_dir / f"{name}.png", data["runs"], f"{name}, mode {mode}", volume_duration_s(cfg)

@@ -1,0 +1,105 @@
+"""The OCT's axial measurement of the apex into mode predictive's estimate (issue 14 item 2).
+
+What the OCT measures is the axial distance from the scanner to the apex (state.ApexMeasurement:
+its depth in the window plus the reference arm's read-back, oct/apex.py), of the scanner as it
+truly was at the B-scan, wander and all. The estimate is of the apex in the robot frame, so the
+measurement is fused as the apex's x = the scanner's x at the B-scan's mid-time (its feedback
+interpolated there, or the predictor's beyond the newest feedback: `scanner_at`) + that distance.
+The reference arm's command is the estimate against the scanner's prediction over the stage's
+lead (controller `_predicted_aim`), the same feedback on both sides: what the robot's feedback
+misses of the tool's true position (its repeatability wander, which the OCT sees) then enters the
+command as the OCT measured it, so the arm nulls the distance the OCT sees.
+
+Fused with its timestamp (the estimator re-fuses later measurements), its age is its latency:
+acquisition, processing, the wait for the stage's next poll and the hop to the loop (10–35 ms in
+virtual time, sim.oct_apex, [oct] apex_stage_wait_ms). The pupil tracker's depth goes on being
+fused beside it, weighted by its variance (64 µm against 10: a tenth of the OCT's weight per
+frame, at 3.6× the rate); leaving it out while the OCT leads made the loop ring after the steps
+(measured: 120–340 µm axial accuracy, `experiment axial`), the OCT's 39 Hz then the only axial
+input. While the OCT found the apex within `predictive_oct_lost_after_s`, the estimate's x axis
+takes the OCT's own jerk density (`predictive_oct_jerk_psd_mm2_s5`): the OCT's precision buys a
+lower bandwidth's averaging (the manoeuvre gate still raises it for a step); without it, the pupil
+tracker's density and depth carry the axis as before. A B-scan without a surface (out of the
+window, no eye, a blink) or farther than `predictive_oct_gate_mm` from the estimate is not fused.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from octbot.config import ControlConfig
+from octbot.control.estimator import EyeEstimator, Measurement
+from octbot.state import ApexMeasurement, RobotFeedback, Vec
+
+# a measurement's variance on an axis it does not measure (as controller.UNMEASURED_VAR)
+_UNMEASURED_VAR = 1e6
+
+
+class OctAxial:
+    def __init__(self, c: ControlConfig) -> None:
+        self.enabled = c.predictive_oct_axial
+        self._var_mm2 = np.array([(c.predictive_oct_noise_um * 1e-3) ** 2, _UNMEASURED_VAR,
+                                  _UNMEASURED_VAR])
+        self._lost_after_s = c.predictive_oct_lost_after_s
+        self._gate_mm = c.predictive_oct_gate_mm
+        self._base_q = float(c.predictive_jerk_psd_mm2_s5[0])
+        self._oct_q = c.predictive_oct_jerk_psd_mm2_s5
+        self._seq: int | None = None
+        self.last_found_t_s: float | None = None
+        self.fused = 0  # measurements fused
+        self.not_found = 0  # B-scans without an apex
+        self.rejected = 0  # ... with one too far from the estimate
+
+    def reset(self) -> None:
+        self._seq = None
+        self.last_found_t_s = None
+
+    def tune(self, estimator: EyeEstimator, t_s: float) -> None:
+        """The x axis' jerk density: the OCT's own while it leads the axis, else the pupil
+        tracker's (control.predictive_jerk_psd_mm2_s5[0])."""
+        estimator.q[0] = self._oct_q if self.leads(t_s) else self._base_q
+
+    def leads(self, t_s: float) -> bool:
+        """Whether the OCT measured the apex recently enough at `t_s` to lead the axial axis."""
+        t = self.last_found_t_s
+        return self.enabled and t is not None and t_s <= t + self._lost_after_s
+
+    def take(self, item: tuple[int, ApexMeasurement], estimator: EyeEstimator,
+             scanner_at: Callable[[float, RobotFeedback], Vec | None],
+             robot: RobotFeedback) -> bool:
+        """A new apex measurement into the estimate; True when fused."""
+        if not self.enabled:
+            return False
+        seq, m = item
+        if seq == self._seq:
+            return False
+        self._seq = seq
+        if not (m.found and math.isfinite(m.distance_mm)):
+            self.not_found += 1
+            return False
+        scanner = scanner_at(m.t_s, robot)
+        if scanner is None:
+            return False
+        pred = estimator.predict(m.t_s)
+        if pred is None:
+            return False
+        z = pred[0].copy()  # y, z: the estimate's own (they carry no weight)
+        z[0] = float(scanner[0]) + m.distance_mm
+        if abs(z[0] - pred[0][0]) > self._gate_mm:
+            # another surface than the apex (the window holds the iris or the lens when the
+            # cornea has left it at the top), or a mirror image: not this eye's apex
+            self.rejected += 1
+            return False
+        var = self._var_mm2.copy()
+        # the stage's position at the B-scan is interpolated between its polls; it moves in a
+        # burst after each command, so it may lie anywhere in between: ± half the span (1σ)
+        var[0] += (0.5 * m.stage_span_mm) ** 2
+        if not estimator.add(Measurement(m.t_s, z, var)):
+            return False
+        self.fused += 1
+        self.last_found_t_s = (m.t_s if self.last_found_t_s is None
+                               else max(self.last_found_t_s, m.t_s))
+        return True
