@@ -39,6 +39,25 @@ def test_live_bscans_reach_shared_state(cfg: config.Config, process: bool) -> No
 
 
 @pytest.mark.parametrize("process", [True, False], ids=["own-process", "threads"])
+def test_the_live_cross_gives_apex_measurements(cfg: config.Config, process: bool) -> None:
+    # issue 14 item 2: each cross's horizontal arm, measured (oct/apex.py) and stamped with its
+    # mid-time, once the stage's next poll is in
+    cfg = config.replace(cfg, daemon={"oct_process": process})
+
+    async def script(d: Daemon):  # type: ignore[no-untyped-def]
+        await wait_for_async(lambda: d.state.apex.seq >= 5, 30.0, "apex measurements")
+        latest = d.state.apex.latest
+        return latest, d.state.bscan.get()
+
+    latest, img = _run(cfg, script)
+    assert latest is not None and img is not None
+    m = latest.sample
+    assert latest.t_received_s >= m.t_s  # published after its B-scan's middle
+    assert np.isfinite(m.stage_mm)  # the stage's read-back was there
+    assert m.found == np.isfinite(m.distance_mm)
+
+
+@pytest.mark.parametrize("process", [True, False], ids=["own-process", "threads"])
 def test_acquire_a_volume_through_the_command_path(cfg: config.Config, process: bool) -> None:
     # a queue that holds the whole volume: the control loop's real-time threads rightly outrank the
     # OCT workers, so on a loaded 2-core machine the default 6-deep queue drops B-scans (counted

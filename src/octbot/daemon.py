@@ -163,6 +163,8 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
     spectra from the world's geometry, fed from the event loop (`GeometryFeed`); the AlazarTech
     card's come from the card. In its own process (`daemon.oct_process`) or in this one."""
     realtime = cfg.daemon.realtime and clock.thread_safe
+    # the live cross's apex into state.apex (oct/apex.py): the distances it is measured from
+    axial = (cfg.control.working_distance_mm, cfg.control.stage_neutral_mm)
     match cfg.rig.digitizer:
         case SimBackend():
             from octbot.sim.digitizer import GeometryFeed
@@ -185,7 +187,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
                 GeometryFeed(sim_world(), clock, recorder.record)  # type: ignore[arg-type]
             )
             return OctService(cfg.oct, digitizer, state, live=cfg.daemon.oct_live,
-                              ready=lambda: not recorder.empty)
+                              ready=lambda: not recorder.empty, axial=axial)
         case AlazarBackend() as card:
             from octbot.oct.digitizer_source import alazar_process_digitizer
 
@@ -202,7 +204,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
             # PreciseClock, readable from any thread)
             source = DigitizerSource(AlazarDigitizer(card, clock), card.timeout_s,
                                      samples_per_ascan=cfg.oct.samples_per_ascan)
-            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live)
+            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live, axial=axial)
 
 
 def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:

@@ -10,11 +10,10 @@ at the pupil, the apex lies within a fraction of a mm of it), and says when it c
   centre; its vertex (or, where the fit's vertex falls outside that span, the fit's depth at the
   centre) is the apex. Over ±1 mm the cornea (R ≈ 7.8 mm) sags 64 µm (12 px): the fit is well
   conditioned, and it averages the A-scans' independent errors;
-- not found: a first surface dimmer than `min_peak_db` (not the apex's specular reflex: the
-  iris, the lens, the sclera), fewer than `min_ascans` A-scans with a surface, a surface in the
-  top `SKIP_PX` (the residual DC: the apex is leaving the window at the top) or in the last
-  `edge_px` pixels (leaving at the bottom), or a fit whose residual exceeds `max_rms_px` (not one
-  smooth surface: an eyelid, a lash, a blink).
+- not found: a first surface dimmer than `min_peak_db` (scatter, not an interface), fewer than
+  `min_ascans` A-scans with a surface, a surface in the top `SKIP_PX` (the residual DC: the apex
+  is leaving the window at the top) or in the last `edge_px` pixels (leaving at the bottom), or a
+  fit whose residual exceeds `max_rms_px` (not one smooth surface: an eyelid, a lash, a blink).
 
 Noise (the argument; tests/test_oct_apex.py measures it). One A-scan places a reflection of
 FWHM 11.6 µm (2.2 px of 5.38 µm) at an SNR of ≈40 dB with a parabolic peak to a small fraction of
@@ -28,6 +27,7 @@ timing, not by the image (measured: ≤ 0.6 µm bias, ≤ 0.2 µm sd, tests/test
 
 from __future__ import annotations
 
+import asyncio
 import math
 from dataclasses import dataclass
 from itertools import pairwise
@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from octbot.oct.config import OctConfig
 from octbot.oct.metrics import SKIP_PX, _db_to_u8, noise_floor_u8, surface_px
-from octbot.state import ApexMeasurement, StageState, Stamped
+from octbot.state import ApexMeasurement, SharedState, StageState, Stamped
 
 
 @dataclass(frozen=True)
@@ -74,8 +74,8 @@ def apex_depth(image: NDArray[np.uint8], cfg: OctConfig, pixel_mm: float, length
     if s.min() <= SKIP_PX + 1 or s.max() >= n_d - edge_px:
         return NOT_FOUND
     if min_peak_db is not None:
-        # the apex's specular reflex is the brightest thing in an anterior B-scan (56 dB on the
-        # simulated rig, the iris 16): a dimmer first surface is not the cornea's apex
+        # a reflecting interface, not scatter or noise (the apex's specular reflex itself is
+        # only there within ≈0.1 mm of the beam: 53 dB on axis, 22 dB 0.1 mm off, measured)
         rows = np.flatnonzero(ok)
         peaks = sub[rows, np.clip(np.round(s).astype(int), 0, n_d - 1)]
         floor_u8 = (min_peak_db - cfg.display_min_db) * 255.0 / (
@@ -162,3 +162,46 @@ def measurement(depth: ApexDepth, t_s: float, stage: list[tuple[float, float]],
     d = scanner_to_apex_mm(depth.depth_mm, pos, working_distance_mm, cfg.apex_focus_depth_mm,
                            stage_neutral_mm)
     return ApexMeasurement(t_s, True, d, depth.depth_mm, pos, stage_span(stage, t_s))
+
+
+class ApexPublisher:
+    """The live cross's apex measurement into SharedState (`state.apex`), for the OCT engine in
+    the daemon (oct/service.py, oct/process.py; real time only). The depth is found on the
+    engine's side (a worker or the pipe's receiving thread: ≈1–2 ms, never on the event loop);
+    the measurement is made on the event loop's thread, once the stage's read-back after the
+    B-scan's mid-time has arrived (at most [oct] apex_stage_wait_ms later), and put there."""
+
+    RETRY_S = 0.002  # how often a measurement waiting for the stage's poll looks again
+
+    def __init__(self, cfg: OctConfig, state: SharedState, working_distance_mm: float,
+                 stage_neutral_mm: float) -> None:
+        self.cfg = cfg
+        self.state = state
+        self.working_distance_mm = working_distance_mm
+        self.stage_neutral_mm = stage_neutral_mm
+        self.published = 0
+
+    def depth(self, pattern: str, index: int, image_ad: NDArray[np.uint8],
+              pixel_mm: float) -> ApexDepth | None:
+        """The apex depth of a live B-scan `image[a, d]`: the cross's horizontal arm only (None
+        for any other B-scan)."""
+        if pattern != "cross" or index != 0:
+            return None
+        return image_depth(image_ad, self.cfg, pixel_mm, self.cfg.cross_length_mm)
+
+    def mid_time_s(self, t_first_s: float) -> float:
+        """A cross B-scan's acquisition mid-time from its first A-scan's."""
+        return t_first_s + 0.5 * self.cfg.ascans_per_bscan / self.cfg.ascan_rate_hz
+
+    def publish(self, loop: asyncio.AbstractEventLoop, depth: ApexDepth, t_mid_s: float,
+                waited_s: float = 0.0) -> None:
+        """On the event loop's thread."""
+        stage = stage_samples(self.state.stage.recent())
+        if not stage_covers(stage, t_mid_s) and waited_s < self.cfg.apex_stage_wait_ms * 1e-3:
+            loop.call_later(self.RETRY_S, self.publish, loop, depth, t_mid_s,
+                            waited_s + self.RETRY_S)
+            return
+        m = measurement(depth, t_mid_s, stage, self.cfg, self.working_distance_mm,
+                        self.stage_neutral_mm)
+        self.state.apex.put(m, loop.time())
+        self.published += 1

@@ -32,6 +32,8 @@ import numpy as np
 
 from octbot.clock import DAEMON_PRIORITY, enter_realtime
 from octbot.config import Config
+from octbot.oct.apex import ApexPublisher
+from octbot.oct.processing import pixel_mm as processing_pixel_mm
 from octbot.oct.service import bscan_image, publish_bscan
 from octbot.state import BScanImage, SharedState, VolumeImages
 
@@ -163,6 +165,10 @@ class OctProcess:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stats: dict[str, float] = {}
         self.last_error: str | None = None
+        # the live cross's apex into state.apex (found on the receiving thread)
+        c = cfg.control
+        self.apex = ApexPublisher(cfg.oct, state, c.working_distance_mm, c.stage_neutral_mm)
+        self._pixel_mm = processing_pixel_mm(cfg.oct)
         self._receiver: threading.Thread | None = None
         self._ready = threading.Event()
         # Messages to the child leave through a sender thread: a pipe whose reader is busy blocks
@@ -272,6 +278,10 @@ class OctProcess:
             elif kind == "bscan":
                 img = bscan_image(self.cfg.oct, *msg[1:])
                 loop.call_soon_threadsafe(self._publish_bscan, img)
+                depth = self.apex.depth(img.kind, img.index, img.image_u8.T, self._pixel_mm)
+                if depth is not None:
+                    loop.call_soon_threadsafe(self.apex.publish, loop, depth,
+                                              self.apex.mid_time_s(img.t_s))
             elif kind == "volume":
                 loop.call_soon_threadsafe(self._publish_volume, msg[1])
             elif kind == "stats":

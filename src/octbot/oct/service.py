@@ -15,6 +15,7 @@ from concurrent.futures import Future
 import numpy as np
 
 from octbot.oct import scan as scan_patterns
+from octbot.oct.apex import ApexDepth, ApexPublisher
 from octbot.oct.config import OctConfig
 from octbot.oct.engine import BScan, OctEngine, RawSource
 from octbot.oct.metrics import volume_metrics
@@ -72,9 +73,12 @@ class OctService:
     name = "oct"
 
     def __init__(self, cfg: OctConfig, source: RawSource, state: SharedState, *,
-                 live: bool = True, ready: Callable[[], bool] | None = None) -> None:
+                 live: bool = True, ready: Callable[[], bool] | None = None,
+                 axial: tuple[float, float] | None = None) -> None:
         self.cfg = cfg
         self.state = state
+        # (working distance, stage neutral) mm: the live cross's apex into state.apex
+        self.apex = None if axial is None else ApexPublisher(cfg, state, *axial)
         self._live_on_start = live
         self._ready = ready  # e.g. the simulated digitizer has its first geometry
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -85,6 +89,10 @@ class OctService:
     def _on_bscan(self, b: BScan) -> None:
         img = bscan_image(self.cfg, b.t_s, b.pattern, b.index, np.ascontiguousarray(b.image.T))
         self._hop(self._publish_bscan, img)
+        if self.apex is not None:
+            depth = self.apex.depth(b.pattern, b.index, b.image, b.pixel_mm)
+            if depth is not None:
+                self._hop(self._publish_apex, (depth, self.apex.mid_time_s(b.t_s)))
 
     def _on_volume(self, v: Volume) -> None:
         self._hop(self._publish_volume, volume_images(v, self.cfg))
@@ -100,6 +108,10 @@ class OctService:
 
     def _publish_volume(self, images: VolumeImages) -> None:
         self.state.volume.put(images, self._now())
+
+    def _publish_apex(self, item: tuple[ApexDepth, float]) -> None:
+        assert self.apex is not None and self._loop is not None
+        self.apex.publish(self._loop, *item)
 
     def _now(self) -> float:
         return self._loop.time() if self._loop is not None else 0.0
