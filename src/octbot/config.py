@@ -143,8 +143,12 @@ class ControlConfig:
     predictive_oct_noise_um: float = _f(gt=0, le=1000)
     predictive_oct_lost_after_s: float = _f(gt=0, le=1)
     predictive_oct_jerk_psd_mm2_s5: float = _f(gt=0, le=1e12)
+    # the pupil tracker's depth noise while the OCT leads (its accuracy: bias included), µm
+    predictive_oct_pupil_noise_um: float = _f(gt=0, le=10_000)
     # an apex farther than this from the estimate is another surface, not fused
     predictive_oct_gate_mm: float = _f(gt=0, le=10)
+    # ... and none while the pupil lies farther than this from the scanner's axis (laterally)
+    predictive_oct_lateral_mm: float = _f(gt=0, le=15)
     aligned_tolerance_mm: float = _f(gt=0)
     aligned_axial_tolerance_mm: float = _f(gt=0)
     aligned_hold_s: float = _f(ge=0)

@@ -234,10 +234,11 @@ class Controller:
             self.average.clear()  # stale samples must not steer the next approach
             self._reset_estimate()
         predictive = inp.mode == PREDICTIVE_MODE
-        # the OCT's apex only while the beam is on the pupil (aimed near the apex): elsewhere a
-        # B-scan's first surface is the sclera, the iris or the lens
-        if (predictive and pupil_near and robot_ok and inp.apex is not None
-                and self.estimator.initialized):
+        # the OCT's apex only while the beam is aimed near the apex (the pupil within
+        # predictive_oct_lateral_mm of the axis): off it the B-scan's surface is deeper by the
+        # cornea's sag, then the sclera, the iris or the lens
+        if (predictive and p is not None and math.hypot(p[1], p[2]) <= c.predictive_oct_lateral_mm
+                and robot_ok and inp.apex is not None and self.estimator.initialized):
             self.oct_axial.take(inp.apex, self.estimator, self._scanner_at, robot)  # type: ignore[arg-type]
         if predictive:
             self.oct_axial.tune(self.estimator, inp.t_s)
@@ -350,6 +351,8 @@ class Controller:
             axial_var = np.full(3, UNMEASURED_VAR)
             axial_var[0] = self._pupil_var[0]
             t_depth = t_c - self.cfg.control.predictive_pupil_depth_age_ms * 1e-3
+            # the OCT leading the axis: the pupil's depth at its accuracy (control/oct_axial.py)
+            axial_var[0] = self.oct_axial.pupil_depth_var(t_depth, axial_var[0])
             # the scanner where it was then: a moving robot would otherwise read as eye motion,
             # which the robot, following the estimate, would then chase
             at_depth = self._scanner_at(t_depth, robot)

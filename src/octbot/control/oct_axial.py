@@ -47,6 +47,7 @@ class OctAxial:
         self._gate_mm = c.predictive_oct_gate_mm
         self._base_q = float(c.predictive_jerk_psd_mm2_s5[0])
         self._oct_q = c.predictive_oct_jerk_psd_mm2_s5
+        self._pupil_var_mm2 = (c.predictive_oct_pupil_noise_um * 1e-3) ** 2
         self._seq: int | None = None
         self.last_found_t_s: float | None = None
         self.fused = 0  # measurements fused
@@ -61,6 +62,13 @@ class OctAxial:
         """The x axis' jerk density: the OCT's own while it leads the axis, else the pupil
         tracker's (control.predictive_jerk_psd_mm2_s5[0])."""
         estimator.q[0] = self._oct_q if self.leads(t_s) else self._base_q
+
+    def pupil_depth_var(self, t_s: float, var_mm2: float) -> float:
+        """The pupil tracker's depth variance at `t_s`: its own (its Table I precision) unless the
+        OCT leads the axis; then its accuracy (`predictive_oct_pupil_noise_um`), which holds its
+        bias too: in a pursuit it lags the eye by ≈0.2 mm (measured), which at its precision's
+        weight pulled the fused estimate 211 µm off the OCT's unbiased measurements."""
+        return self._pupil_var_mm2 if self.leads(t_s) else var_mm2
 
     def leads(self, t_s: float) -> bool:
         """Whether the OCT measured the apex recently enough at `t_s` to lead the axial axis."""
@@ -95,8 +103,9 @@ class OctAxial:
             return False
         var = self._var_mm2.copy()
         # the stage's position at the B-scan is interpolated between its polls; it moves in a
-        # burst after each command, so it may lie anywhere in between: ± half the span (1σ)
-        var[0] += (0.5 * m.stage_span_mm) ** 2
+        # burst after each command, so it may lie anywhere in between: uniformly, span/√12 (1σ;
+        # measured in a 20 mm/s pursuit: 26 µm sd for a 164 µm mean span, a sixth)
+        var[0] += m.stage_span_mm**2 / 12.0
         if not estimator.add(Measurement(m.t_s, z, var)):
             return False
         self.fused += 1
