@@ -237,9 +237,13 @@ class Controller:
         # the OCT's apex only while the beam is aimed near the apex (the pupil within
         # predictive_oct_lateral_mm of the axis): off it the B-scan's surface is deeper by the
         # cornea's sag, then the sclera, the iris or the lens
-        if (predictive and p is not None and math.hypot(p[1], p[2]) <= c.predictive_oct_lateral_mm
-                and robot_ok and inp.apex is not None and self.estimator.initialized):
+        on_apex = p is not None and math.hypot(p[1], p[2]) <= c.predictive_oct_lateral_mm
+        if predictive and on_apex and robot_ok and inp.apex is not None and (
+            self.estimator.initialized
+        ):
             self.oct_axial.take(inp.apex, self.estimator, self._scanner_at, robot)  # type: ignore[arg-type]
+        elif predictive and not on_apex:
+            self.oct_axial.release()
         if predictive:
             self.oct_axial.tune(self.estimator, inp.t_s)
         if predictive and pupil_near and robot_ok:
@@ -351,17 +355,14 @@ class Controller:
             axial_var = np.full(3, UNMEASURED_VAR)
             axial_var[0] = self._pupil_var[0]
             t_depth = t_c - self.cfg.control.predictive_pupil_depth_age_ms * 1e-3
-            # the OCT leading the axis: the pupil's depth weighed at its accuracy, its manoeuvre
-            # gate judged at its precision (control/oct_axial.py)
-            gate_var = axial_var.copy()
+            # the OCT leading the axis: the pupil's depth at its accuracy (control/oct_axial.py)
             axial_var[0] = self.oct_axial.pupil_depth_var(t_depth, axial_var[0])
             # the scanner where it was then: a moving robot would otherwise read as eye motion,
             # which the robot, following the estimate, would then chase
             at_depth = self._scanner_at(t_depth, robot)
             if at_depth is not None:
                 depth_apex = at_depth + self._standoff + p
-                self.estimator.add(Measurement(t_depth, depth_apex, axial_var,
-                                               gate_var_mm2=gate_var))
+                self.estimator.add(Measurement(t_depth, depth_apex, axial_var))
 
     def _pupil_led(self, t_s: float) -> bool:
         """Whether the pupil tracker was feeding the estimate at `t_s`: then the eye cameras'

@@ -64,9 +64,6 @@ class Measurement:
     z_mm: Vec  # apex, robot frame
     var_mm2: Vec  # per-axis measurement variance
     reset_position: bool = False  # a tracker re-acquired: take its position, keep the velocity
-    # the variance its manoeuvre gate is judged with, where not `var_mm2` (a measurement
-    # down-weighted for its bias is still as precise as it is: a step shows in it as soon)
-    gate_var_mm2: Vec | None = None
 
 
 @dataclass
@@ -103,9 +100,6 @@ class EyeEstimator:
         self._post: list[_Posterior] = []  # posterior after each of _meas
         self._base: _Posterior | None = None  # the state before the oldest kept measurement
         self.dropped_late = 0  # measurements older than the kept history
-        # per axis, the raised jerk density of a manoeuvre where not q × maneuver_q_factor (an
-        # axis whose q is lowered for a precise sensor keeps the bandwidth of a step)
-        self.q_raised: Arr | None = None
 
     # ------------------------------------------------------------------------------ state
     @property
@@ -180,13 +174,11 @@ class EyeEstimator:
         # (held for a while: the first frames of a step correct the position, the acceleration
         # state needs a few more at the raised bandwidth)
         nu2 = (m.z_mm - x[:, 0]) ** 2
-        gate_var = m.var_mm2 if m.gate_var_mm2 is None else m.gate_var_mm2
-        outside = nu2 > self.gate2 * (p[:, 0, 0] + gate_var)
+        outside = nu2 > self.gate2 * (p[:, 0, 0] + m.var_mm2)
         until = np.where(outside, m.t_s + self.maneuver_hold_s, prior.maneuver_until_s)
         raised = until >= m.t_s
         if np.any(raised):
-            q_up = self.q * self.maneuver_q_factor if self.q_raised is None else self.q_raised
-            q = np.where(raised, q_up, self.q)
+            q = np.where(raised, self.q * self.maneuver_q_factor, self.q)
             p = fpf + process_noise(h, q)
         if m.reset_position:
             # re-acquired after a gap: the other tracker's estimate may be off by its bias

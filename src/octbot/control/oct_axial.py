@@ -14,15 +14,18 @@ Fused with its timestamp (the estimator re-fuses later measurements), its age is
 acquisition, processing, the wait for the stage's next poll and the hop to the loop (10–35 ms in
 virtual time, sim.oct_apex, [oct] apex_stage_wait_ms). The pupil tracker's depth goes on being
 fused beside it; while the OCT leads the axis (it found the apex within
-`predictive_oct_lost_after_s`) at its accuracy (`predictive_oct_pupil_noise_um`, 170 µm: its error
-is not white, in a pursuit it lags the eye by ≈0.2 mm) rather than its 64 µm precision, and the
-estimate's x axis takes the OCT's own jerk density (`predictive_oct_jerk_psd_mm2_s5`): the OCT's
-precision buys a lower bandwidth's averaging (the manoeuvre gate still raises it for a step).
-Leaving the pupil's depth out altogether made the loop ring after steps (measured: 120–340 µm
-axial accuracy, `experiment axial`), the OCT's 39 Hz then the only axial input. Without the OCT,
-the pupil tracker's density and depth carry the axis as before. A B-scan without a surface (out of
-the window, no eye, a blink), farther than `predictive_oct_gate_mm` from the estimate, or taken
-while the pupil lies more than `predictive_oct_lateral_mm` off the axis is not fused.
+`predictive_oct_lost_after_s`, and the beam has stayed on the apex since) at its accuracy
+(`predictive_oct_pupil_noise_um`, 170 µm: its error is not white, in a pursuit it lags the eye by
+≈0.2 mm) rather than its 64 µm precision, and the estimate's x axis takes the OCT's own jerk
+density (`predictive_oct_jerk_psd_mm2_s5`): the OCT's precision buys a lower bandwidth's
+averaging (the manoeuvre gate still raises it for a step). Leaving the pupil's depth out
+altogether made the loop ring after steps (measured: 120–340 µm axial accuracy, `experiment
+axial`), the OCT's 39 Hz then the only axial input. Without the OCT, the pupil tracker's density
+and depth carry the axis as before. A B-scan without a surface (out of the window, no eye, a
+blink), farther than `predictive_oct_gate_mm` from the estimate, or taken while the pupil lies
+more than `predictive_oct_lateral_mm` off the axis is not fused, and the last of these releases
+the axis to the pupil at once (a pursuit's onset throws the beam off the apex: the OCT's slow
+filter would miss its axial onset).
 """
 
 from __future__ import annotations
@@ -60,15 +63,14 @@ class OctAxial:
         self._seq = None
         self.last_found_t_s = None
 
+    def release(self) -> None:
+        """The beam is off the apex: the pupil tracker leads the axis from now on."""
+        self.last_found_t_s = None
+
     def tune(self, estimator: EyeEstimator, t_s: float) -> None:
         """The x axis' jerk density: the OCT's own while it leads the axis, else the pupil
         tracker's (control.predictive_jerk_psd_mm2_s5[0])."""
         estimator.q[0] = self._oct_q if self.leads(t_s) else self._base_q
-        # a manoeuvre (a step, a pursuit's onset) raises x to the pupil-led filter's raised
-        # density either way: the OCT's low density × the factor would follow it 2.2× slower
-        if estimator.q_raised is None:
-            estimator.q_raised = estimator.q * estimator.maneuver_q_factor
-        estimator.q_raised[0] = self._base_q * estimator.maneuver_q_factor
 
     def pupil_depth_var(self, t_s: float, var_mm2: float) -> float:
         """The pupil tracker's depth variance at `t_s`: its own (its Table I precision) unless the
