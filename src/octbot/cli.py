@@ -264,7 +264,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 # the experiments' names (experiments.runner.NAMES; kept here so that `--help` imports no plots)
 EXPERIMENTS = (
-    "tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep", "behaviour"
+    "tracking", "step", "pursuit", "alignment", "physiologic", "startle", "sweep", "behaviour",
+    "axial",
 )
 
 

@@ -38,6 +38,7 @@ import numpy as np
 from octbot.clock import DAEMON_PRIORITY, Clock, enter_realtime, restore_policy, thread_policy
 from octbot.config import (
     MODES,
+    PREDICTIVE_MODE,
     AlazarBackend,
     Config,
     DaqmxGalvoBackend,
@@ -162,6 +163,8 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
     spectra from the world's geometry, fed from the event loop (`GeometryFeed`); the AlazarTech
     card's come from the card. In its own process (`daemon.oct_process`) or in this one."""
     realtime = cfg.daemon.realtime and clock.thread_safe
+    # the live cross's apex into state.apex (oct/apex.py): the distances it is measured from
+    axial = (cfg.control.working_distance_mm, cfg.control.stage_neutral_mm)
     match cfg.rig.digitizer:
         case SimBackend():
             from octbot.sim.digitizer import GeometryFeed
@@ -184,7 +187,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
                 GeometryFeed(sim_world(), clock, recorder.record)  # type: ignore[arg-type]
             )
             return OctService(cfg.oct, digitizer, state, live=cfg.daemon.oct_live,
-                              ready=lambda: not recorder.empty)
+                              ready=lambda: not recorder.empty, axial=axial)
         case AlazarBackend() as card:
             from octbot.oct.digitizer_source import alazar_process_digitizer
 
@@ -201,7 +204,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
             # PreciseClock, readable from any thread)
             source = DigitizerSource(AlazarDigitizer(card, clock), card.timeout_s,
                                      samples_per_ascan=cfg.oct.samples_per_ascan)
-            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live)
+            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live, axial=axial)
 
 
 def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
@@ -308,7 +311,19 @@ def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:
         # The engine paces itself on the real clock; in virtual time (experiments, tests) the
         # experiments synthesise their volumes from the recorded run instead.
         rig.oct = _build_oct(cfg, clock, state, rig, sim_world)  # type: ignore[assignment]
+    elif _sim_apex(cfg, clock):
+        # virtual time has no OCT engine: the apex measurement of its live cross is made in the
+        # loop (sim/oct_apex.py), for mode predictive's axial fusion only (costly in wall time)
+        from octbot.sim.oct_apex import SimApexSource
+
+        rig.helpers.append(SimApexSource(sim_world(), clock))
     return rig
+
+
+def _sim_apex(cfg: Config, clock: Clock) -> bool:
+    c = cfg.control
+    return (clock.virtual and cfg.sim.oct_apex.enabled and isinstance(cfg.rig.digitizer, SimBackend)
+            and c.mode == PREDICTIVE_MODE and c.predictive_oct_axial)
 
 
 @dataclass

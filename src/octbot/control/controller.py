@@ -52,11 +52,12 @@ from octbot.control.behaviour import BehaviourMonitor
 from octbot.control.estimator import EyeEstimator, Measurement
 from octbot.control.faults import FaultMonitor
 from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
+from octbot.control.oct_axial import OctAxial
 from octbot.control.predictor import ScannerPredictor
 from octbot.control.safety import Command, SafetySupervisor
 from octbot.control.state_machine import TrackingState, next_state
 from octbot.control.trajectory import TrajectoryGenerator
-from octbot.state import EyeEstimate, PupilEstimate, RobotFeedback, Vec
+from octbot.state import ApexMeasurement, EyeEstimate, PupilEstimate, RobotFeedback, Vec
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,8 @@ class ControlInput:
     # how late the loop woke for this cycle: feedback that aged while the loop itself stalled
     # is the loop's delay (its watchdog's business), not the robot's
     loop_late_s: float = 0.0
+    # the OCT's axial measurement of the apex (mode predictive only): (sequence number, sample)
+    apex: tuple[int, ApexMeasurement] | None = None
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,7 @@ class Controller:
         self._recent_target: dict[int, deque[tuple[float, Vec]]] = {}
         self._hold_place: dict[int, Vec] | None = None
         self._last_aim: tuple[tuple[float, float], float] = ((0.0, 0.0), c.stage_neutral_mm)
+        self.oct_axial = OctAxial(c)  # the OCT's apex depth into the estimate (issue 14 item 2)
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None, float | None]:
@@ -281,6 +285,18 @@ class Controller:
             self.average.clear()  # stale samples must not steer the next approach
             self._reset_estimate()
         predictive = inp.mode == PREDICTIVE_MODE
+        # the OCT's apex only while the beam is aimed near the apex (the pupil within
+        # predictive_oct_lateral_mm of the axis): off it the B-scan's surface is deeper by the
+        # cornea's sag, then the sclera, the iris or the lens
+        on_apex = p is not None and math.hypot(p[1], p[2]) <= c.predictive_oct_lateral_mm
+        if predictive and on_apex and robot_ok and inp.apex is not None and (
+            self.estimator.initialized
+        ):
+            self.oct_axial.take(inp.apex, self.estimator, self._scanner_at, robot)  # type: ignore[arg-type]
+        elif predictive and not on_apex:
+            self.oct_axial.release()
+        if predictive:
+            self.oct_axial.tune(self.estimator, inp.t_s)
         if predictive and pupil_near and robot_ok:
             self._take_pupil(inp, p, robot)  # type: ignore[arg-type]
 
@@ -390,6 +406,7 @@ class Controller:
     # ---------------------------------------------------------------------- mode predictive
     def _reset_estimate(self) -> None:
         self.estimator.reset()
+        self.oct_axial.reset()
         self._pupil_fed_seq = None
         self._pupil_fed_t = None
         self._pupil_depth = None
@@ -424,6 +441,8 @@ class Controller:
             axial_var = np.full(3, UNMEASURED_VAR)
             axial_var[0] = self._pupil_var[0]
             t_depth = t_c - self.cfg.control.predictive_pupil_depth_age_ms * 1e-3
+            # the OCT leading the axis: the pupil's depth at its accuracy (control/oct_axial.py)
+            axial_var[0] = self.oct_axial.pupil_depth_var(t_depth, axial_var[0])
             # the scanner where it was then: a moving robot would otherwise read as eye motion,
             # which the robot, following the estimate, would then chase
             at_depth = self._scanner_at(t_depth, robot)
@@ -478,6 +497,18 @@ class Controller:
             for i in axes:
                 out[i] = aim[i]
         return out
+
+    def axial_estimate_mm(self, t_s: float) -> float | None:
+        """The apex relative to the focal point along x at `t_s` as mode predictive estimates it
+        (the eye's estimate against the scanner's prediction): what the reference arm nulls.
+        None outside the mode or before its estimate starts."""
+        if not self._modelling:
+            return None
+        eye = self.estimator.predict(t_s, order=2)
+        scanner = self.scanner.predict(t_s)
+        if eye is None or scanner is None:
+            return None
+        return float(eye[0][0] - self._standoff[0] - scanner[0])
 
     def _crosscheck(self, t_s: float, apex_x: float, camera_x: float | None) -> str | None:
         """The pupil cameras' apex against the eye cameras' cornea (both along x, robot frame): a
