@@ -284,3 +284,14 @@ def test_the_startles_lunge_is_the_margins_test_a_fast_axis_is_a_violation() -> 
     assert sections._verdict(fast, "startle")[0] == "VIOLATION"
     ok = {**block, "min_standoff_mm": 80.0}
     assert sections._verdict(ok, "step") == ("safe", "good")
+
+
+def test_a_fixed_mode_experiment_runs_once_per_plant_in_its_mode() -> None:
+    # `axial` measures mode predictive's own estimate: one run per plant, and none when --modes
+    # leaves predictive out; the modes' experiments still run per mode
+    runs = plan.plan("axial,step", "eye,predictive", "nominal,lag80", runner.NAMES)
+    assert [r for r in runs if r.experiment == "axial"] == [
+        plan.Run("nominal", "axial", "predictive"), plan.Run("lag80", "axial", "predictive")]
+    assert len([r for r in runs if r.experiment == "step"]) == 4
+    assert [r.experiment for r in plan.plan("axial,step", "eye", "nominal", runner.NAMES)] == [
+        "step"]

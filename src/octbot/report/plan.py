@@ -19,6 +19,9 @@ Overrides = dict[str, Any]
 
 # experiments whose result does not depend on the mode (the trackers alone: Table I); run once
 MODE_INDEPENDENT = frozenset({"tracking"})
+# experiments of one mode's own machinery, run once per plant in that mode (with --modes naming
+# it): `axial` measures mode predictive's axial estimate with the OCT fused and without
+FIXED_MODE = {"axial": "predictive"}
 
 # issue 14: "a plant with 80 ms lag"
 LAG80_ROBOT_LAG_MS = 80.0
@@ -160,6 +163,9 @@ def plan(
             if e in MODE_INDEPENDENT:
                 if known_variants[v].runs_mode_independent:
                     runs.append(Run(v, e, None))
+                continue
+            if e in FIXED_MODE:
+                runs += [Run(v, e, FIXED_MODE[e])] if FIXED_MODE[e] in ms else []
                 continue
             runs += [Run(v, e, m) for m in ms]
     if not runs:

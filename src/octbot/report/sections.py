@@ -335,6 +335,71 @@ def generic(ctx: Context, experiment: str) -> str:
     return "".join(out)
 
 
+# ------------------------------------------------------------------------ patient behaviour
+BEHAVIOUR_COLS = ("blinks_held", "blinks_dropped_to_track_eye", "blink_mean_time_lost_s",
+                  "withdrawals", "recovery_entries", "volumes_completed", "volumes_usable",
+                  "bscans_reacquired")
+
+
+def behaviour(ctx: Context) -> str:
+    """Blinks, a long closure, a head turn and the face leaving (experiments/behaviour.py): what
+    each mode did, the time it lost and the volumes it still completed."""
+    if not ctx.ran("behaviour"):
+        return _none("behaviour")
+    rows, events = [], []
+    for v in ctx.variants:
+        for mode in ctx.modes:
+            m = ctx.metrics(v, "behaviour", mode)
+            if m is None:
+                continue
+            vols = m.get("volumes", [])
+            rows.append([v, mode, m.get("behaviour_judged"), *(m.get(k) for k in BEHAVIOUR_COLS),
+                         ", ".join(f"{x['lateral_rms_um']:g}" for x in vols) or "—",
+                         ", ".join(f"{x['axial_rms_um']:g}" for x in vols) or "—"])
+            if v == ctx.main:
+                for e in m.get("events", []):
+                    events.append([mode, e["event"], e["t_s"], e["duration_s"], e["outcome"],
+                                   " → ".join(e["states"]), e["time_lost_s"]])
+    body = table(["plant", "mode", "judged", *BEHAVIOUR_COLS, "lateral_rms_um per volume",
+                  "axial_rms_um per volume"], rows, left=2)
+    body += ('<p class="note">judged: the mode applies the patient-behaviour rules ([behaviour]); '
+             "the paper's modes keep Fig. 4 (a blink drops to TrackEye). B-scans re-acquired: "
+             "spoiled ones re-scanned after the volume's last slot (experiments/reacquire.py). "
+             "The paper reports no figure (§VI names blinks and head turns as the obstacle).</p>")
+    body += f"<h3>Events ({esc(ctx.main)} plant)</h3>"
+    body += table(["mode", "event", "t_s", "duration_s", "outcome", "states", "time_lost_s"],
+                  events, left=2)
+    return body + _errors(ctx, "behaviour") + _per_mode_pngs(ctx, "behaviour", "behaviour.png")
+
+
+# ------------------------------------------------------------------------- axial accuracy
+PAPER_PUPIL_AXIAL_ACCURACY_UM = 170.0  # Table I's pupil axial accuracy, SPEC §3
+AXIAL_TARGET_UM = 17.0  # issue 14: an order of magnitude over the paper's 170 µm
+
+
+def axial(ctx: Context) -> str:
+    """Mode predictive's axial estimate, Table I's way, with the OCT's apex fused and without."""
+    if not ctx.ran("axial"):
+        return _none("axial")
+    rows = []
+    for v in ctx.variants:
+        m = ctx.metrics(v, "axial", "predictive")
+        if m is None:
+            continue
+        for key, what in (("fused", "estimate, OCT fused"), ("pupil_only", "estimate, pupil only"),
+                          ("pupil_raw", "pupil tracker's depth alone")):
+            b = m.get(key) or {}
+            rows.append([v, what, b.get("axial_precision_um"), b.get("axial_accuracy_um"),
+                         b.get("samples"), b.get("oct_fused", "—"), b.get("oct_not_found", "—")])
+    body = table(["plant", "axial measure", "axial_precision_um", "axial_accuracy_um", "samples",
+                  "OCT fused", "OCT not found"], rows, left=2)
+    body += (f'<p class="note">Steps of the head along the optical axis, held still and sampled, '
+             f"scored as Table I scores the trackers (experiments/axial.py). Paper: the pupil "
+             f"tracker's axial accuracy {PAPER_PUPIL_AXIAL_ACCURACY_UM:g} µm (Table I, SPEC §3); "
+             f"issue 14's target for the fused estimate: ≤ {AXIAL_TARGET_UM:g} µm.</p>")
+    return body + _errors(ctx, "axial")
+
+
 DEDICATED: dict[str, tuple[str, Callable[[Context], str]]] = {
     "tracking": ("Table I: tracking precision and accuracy", tracking),
     "step": ("Fig. 8: the step response, settling and bandwidth", step),
@@ -343,6 +408,9 @@ DEDICATED: dict[str, tuple[str, Callable[[Context], str]]] = {
     "pursuit": ("Pursuit: volume scores", pursuit),
     "physiologic": ("Physiologic motion: volume scores", physiologic),
     "startle": ("Startle: the stand-off under a lunge", startle),
+    "behaviour": ("Patient behaviour: blinks, a long closure, a head turn, the face leaving",
+                  behaviour),
+    "axial": ("Axial accuracy: the OCT's apex fused into mode predictive", axial),
 }
 
 
@@ -422,6 +490,10 @@ def robustness_rows(ctx: Context) -> list[dict[str, Any]]:
                                       else max(times))
             sl = ctx.metrics(v, "startle", mode) or {}
             row["startle_min_standoff_mm"] = sl.get("min_standoff_mm")
+            be = ctx.metrics(v, "behaviour", mode) or {}
+            row["behaviour_volumes_usable"] = be.get("volumes_usable")
+            ax = ctx.metrics(v, "axial", mode) or {}
+            row["axial_accuracy_um"] = (ax.get("fused") or {}).get("axial_accuracy_um")
             w = _worst_safety(blocks)
             row["safety"] = w
             row["safe"] = None if w is None else safety_ok(
@@ -433,7 +505,8 @@ def robustness_rows(ctx: Context) -> list[dict[str, Any]]:
 
 ROBUST_COLS = ("step_lag_ms", "step_settling_ms", "step_peak_error_um", "rejection_bandwidth_hz",
                "pursuit_usable_mm_s", "physiologic_usable", "physiologic_lateral_rms_um",
-               "alignment_max_s", "startle_min_standoff_mm")
+               "alignment_max_s", "startle_min_standoff_mm", "behaviour_volumes_usable",
+               "axial_accuracy_um")
 
 
 def robustness(ctx: Context) -> str:
