@@ -8,7 +8,7 @@ them from the paper's §V and Table I)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +68,15 @@ class Context:
 
     def folder(self, variant: str, experiment: str, mode: str | None) -> Path:
         return Run(variant, experiment, mode).out_dir(self.root)
+
+    def each(self, experiment: str) -> Iterator[tuple[str, str, dict[str, Any]]]:
+        """(plant, mode, metrics) of each of the experiment's runs that has metrics, in the
+        page's order."""
+        for v in self.variants:
+            for mode in self.modes:
+                m = self.metrics(v, experiment, mode)
+                if m is not None:
+                    yield v, mode, m
 
     def ran(self, experiment: str) -> list[Outcome]:
         return [o for r, o in self.outcomes.items() if r.experiment == experiment]
@@ -159,17 +168,13 @@ def step(ctx: Context) -> str:
     if not ctx.ran("step"):
         return _none("step")
     rows, classes = [], []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "step", mode)
-            if m is None:
-                continue
-            rows.append([v, mode, *(m.get(k) for k in STEP_COLS)])
-            classes.append("")
-            if v == ctx.main and mode in PAPER_STEP:
-                lag, bw, nb, st = PAPER_STEP[mode]
-                rows.append(["paper", mode, lag, None, None, bw, st, nb, None, None])
-                classes.append("paper")
+    for v, mode, m in ctx.each("step"):
+        rows.append([v, mode, *(m.get(k) for k in STEP_COLS)])
+        classes.append("")
+        if v == ctx.main and mode in PAPER_STEP:
+            lag, bw, nb, st = PAPER_STEP[mode]
+            rows.append(["paper", mode, lag, None, None, bw, st, nb, None, None])
+            classes.append("paper")
     body = table(["plant", "mode", *STEP_COLS], rows, left=2, row_classes=classes)
     body += (f'<p class="note">Paper rows: {esc(PAPER_CITE)}; the paper\'s settling counts B-scans '
              "until realigned, ours is SPEC §4's ±2 % band held to the record's end.</p>")
@@ -197,13 +202,10 @@ def sweep(ctx: Context) -> str:
     if not ctx.ran("sweep"):
         return _none("sweep")
     rows = []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "sweep", mode)
-            if m is not None:
-                s = {p["frequency_hz"]: p["sensitivity"] for p in m["points"]}
-                rows.append([v, mode, m["rejection_bandwidth_hz"], m["rejection_bandwidth_found"],
-                             min(s.values()), max(s.values()), len(s)])
+    for v, mode, m in ctx.each("sweep"):
+        s = {p["frequency_hz"]: p["sensitivity"] for p in m["points"]}
+        rows.append([v, mode, m["rejection_bandwidth_hz"], m["rejection_bandwidth_found"],
+                     min(s.values()), max(s.values()), len(s)])
     body = table(["plant", "mode", "rejection_bandwidth_hz", "found", "min |S|", "max |S|",
                   "points"], rows, left=2)
     sweeps = {mode: m for mode in ctx.modes if (m := ctx.metrics(ctx.main, "sweep", mode))}
@@ -231,13 +233,11 @@ def pursuit(ctx: Context) -> str:
     if not ctx.ran("pursuit"):
         return _none("pursuit")
     rows = []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "pursuit", mode)
-            for r in (m or {}).get("runs", []):
-                paper = PAPER_PURSUIT.get(mode, "") if v == ctx.main else ""
-                rows.append([v, mode, r["velocity_mm_s"], len(r["volumes"]),
-                             *_volume_cells(r["best_volume"]), paper])
+    for v, mode, m in ctx.each("pursuit"):
+        for r in m.get("runs", []):
+            paper = PAPER_PURSUIT.get(mode, "") if v == ctx.main else ""
+            rows.append([v, mode, r["velocity_mm_s"], len(r["volumes"]),
+                         *_volume_cells(r["best_volume"]), paper])
     body = table(["plant", "mode", "velocity_mm_s", "volumes", *VOLUME_COLS, "paper"], rows,
                  left=2)
     body += (f'<p class="note">The best volume of each run (SPEC §4 scores); paper column: '
@@ -249,13 +249,10 @@ def physiologic(ctx: Context) -> str:
     if not ctx.ran("physiologic"):
         return _none("physiologic")
     rows = []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "physiologic", mode)
-            if m is not None:
-                paper = PAPER_PHYSIOLOGIC.get(mode, "") if v == ctx.main else ""
-                rows.append([v, mode, m["aligned_at_s"], len(m["volumes"]),
-                             *_volume_cells(m["best_volume"]), paper])
+    for v, mode, m in ctx.each("physiologic"):
+        paper = PAPER_PHYSIOLOGIC.get(mode, "") if v == ctx.main else ""
+        rows.append([v, mode, m["aligned_at_s"], len(m["volumes"]),
+                     *_volume_cells(m["best_volume"]), paper])
     body = table(["plant", "mode", "aligned_at_s", "volumes", *VOLUME_COLS, "paper"], rows,
                  left=2)
     body += f'<p class="note">The best volume; paper column: {esc(PAPER_CITE)}.</p>'
@@ -267,15 +264,13 @@ def alignment(ctx: Context) -> str:
     if not ctx.ran("alignment"):
         return _none("alignment")
     rows = []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "alignment", mode)
-            for p in (m or {}).get("positions", []):
-                vol = p["volume"]
-                paper = PAPER_ALIGNMENT.get(mode, "") if v == ctx.main else ""
-                rows.append([v, mode, p["name"], p["offset_mm"], p["time_to_align_s"],
-                             p["total_s"], None if vol is None else vol["lateral_offset_um"],
-                             None if vol is None else vol["usable"], paper])
+    for v, mode, m in ctx.each("alignment"):
+        for p in m.get("positions", []):
+            vol = p["volume"]
+            paper = PAPER_ALIGNMENT.get(mode, "") if v == ctx.main else ""
+            rows.append([v, mode, p["name"], p["offset_mm"], p["time_to_align_s"],
+                         p["total_s"], None if vol is None else vol["lateral_offset_um"],
+                         None if vol is None else vol["usable"], paper])
     body = table(["plant", "mode", "position", "offset_mm", "time_to_align_s", "total_s",
                   "lateral_offset_um", "usable", "paper"], rows, left=2)
     body += f'<p class="note">Paper column: {esc(PAPER_CITE)}.</p>'
@@ -288,11 +283,8 @@ def startle(ctx: Context) -> str:
     cols = ("lunge_mm", "lunge_peak_speed_mm_s", "standoff_before_mm", "min_standoff_mm",
             "configured_min_standoff_mm", "never_closer_than_configured", "final_state")
     rows = []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "startle", mode)
-            if m is not None:
-                rows.append([v, mode, *(m.get(k) for k in cols)])
+    for v, mode, m in ctx.each("startle"):
+        rows.append([v, mode, *(m.get(k) for k in cols)])
     body = table(["plant", "mode", *cols], rows, left=2)
     return body + _errors(ctx, "startle") + _per_mode_pngs(ctx, "startle", "startle.png")
 
@@ -347,19 +339,15 @@ def behaviour(ctx: Context) -> str:
     if not ctx.ran("behaviour"):
         return _none("behaviour")
     rows, events = [], []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "behaviour", mode)
-            if m is None:
-                continue
-            vols = m.get("volumes", [])
-            rows.append([v, mode, m.get("behaviour_judged"), *(m.get(k) for k in BEHAVIOUR_COLS),
-                         ", ".join(f"{x['lateral_rms_um']:g}" for x in vols) or "—",
-                         ", ".join(f"{x['axial_rms_um']:g}" for x in vols) or "—"])
-            if v == ctx.main:
-                for e in m.get("events", []):
-                    events.append([mode, e["event"], e["t_s"], e["duration_s"], e["outcome"],
-                                   " → ".join(e["states"]), e["time_lost_s"]])
+    for v, mode, m in ctx.each("behaviour"):
+        vols = m.get("volumes", [])
+        rows.append([v, mode, m.get("behaviour_judged"), *(m.get(k) for k in BEHAVIOUR_COLS),
+                     ", ".join(f"{x['lateral_rms_um']:g}" for x in vols) or "—",
+                     ", ".join(f"{x['axial_rms_um']:g}" for x in vols) or "—"])
+        if v == ctx.main:
+            for e in m.get("events", []):
+                events.append([mode, e["event"], e["t_s"], e["duration_s"], e["outcome"],
+                               " → ".join(e["states"]), e["time_lost_s"]])
     body = table(["plant", "mode", "judged", *BEHAVIOUR_COLS, "lateral_rms_um per volume",
                   "axial_rms_um per volume"], rows, left=2)
     body += ('<p class="note">judged: the mode applies the patient-behaviour rules ([behaviour]); '
@@ -591,11 +579,8 @@ def latency(ctx: Context) -> str:
     body += ('<p class="note">From the configs the runs used (README: "The latency chain, stage by '
              'stage").</p><h3>Measured (the step experiment)</h3>')
     mrows = []
-    for v in ctx.variants:
-        for mode in ctx.modes:
-            m = ctx.metrics(v, "step", mode)
-            if m is not None:
-                mrows.append([v, mode, m["lag_ms"], m["scan_lag_ms"], m["stage_rise_ms"]])
+    for v, mode, m in ctx.each("step"):
+        mrows.append([v, mode, m["lag_ms"], m["scan_lag_ms"], m["stage_rise_ms"]])
     body += table(["plant", "mode", "lag_ms (robot)", "scan_lag_ms (scan centre)",
                    "stage_rise_ms"], mrows, left=2) if mrows else _none("step")
     return body
