@@ -176,6 +176,17 @@ def test_rerun_is_exact_and_finds_a_difference(tmp_path: Path) -> None:
     assert res.first["field"] == "output.command.stage_mm"
 
 
+def test_rerun_is_exact_in_mode_predictive_with_the_octs_apex(tmp_path: Path) -> None:
+    # mode predictive's inputs include the OCT's axial measurement (state.apex): the re-run
+    # must feed it back as the loop consumed it, or its commands differ
+    cfg = config.replace(config.load(), control={"mode": "predictive"})
+    rec = reader.read(_recorded_daemon(tmp_path, 3.0, cfg))
+    steps = rec.topic("/control/step")
+    assert any(s.message["input"]["apex"] is not None for s in steps)
+    res = rerun(rec)
+    assert res.messages_compared > 500 and res.mismatches == 0, res.report()
+
+
 def test_a_truncated_file_reads_back_and_recovers(tmp_path: Path) -> None:
     path = _recorded_daemon(tmp_path, 2.0)
     full = reader.read(path)

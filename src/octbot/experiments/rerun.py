@@ -31,7 +31,7 @@ from octbot.control.controller import ControlInput, Controller
 from octbot.control.safety import SafetySupervisor
 from octbot.record.reader import Recording
 from octbot.record.schema import jsonable
-from octbot.state import EyeEstimate, PupilEstimate, RobotFeedback
+from octbot.state import ApexMeasurement, EyeEstimate, PupilEstimate, RobotFeedback
 
 
 def _vec(v: Any) -> np.ndarray | None:
@@ -54,9 +54,14 @@ def control_input(d: dict[str, Any]) -> ControlInput:
     p = d["pupil"]
     pupil = None if p is None else (int(p[0]), PupilEstimate(
         float(p[1]["t_s"]), bool(p[1]["found"]), _vec(p[1]["position_mm"])))  # type: ignore[arg-type]
+    a = d.get("apex")  # the OCT's axial measurement (mode predictive; absent in older files)
+    # its nan fields were written as strings (JSON has no nan): float() reads them back
+    apex = None if a is None else (int(a[0]), ApexMeasurement(
+        float(a[1]["t_s"]), bool(a[1]["found"]), float(a[1]["distance_mm"]),
+        float(a[1]["depth_mm"]), float(a[1]["stage_mm"]), float(a[1]["stage_span_mm"])))
     return ControlInput(t_s=float(d["t_s"]), robot=robot, eye=tuple(eyes), pupil=pupil,
                         armed=bool(d["armed"]), mode=d["mode"], fault=d["fault"],
-                        loop_late_s=float(d["loop_late_s"]))
+                        loop_late_s=float(d["loop_late_s"]), apex=apex)
 
 
 def _first_difference(a: Any, b: Any, path: str = "") -> tuple[str, Any, Any] | None:

@@ -101,6 +101,7 @@ def status_of(step: dict[str, Any]) -> ControlStatus | None:
         int(counters.get("overruns", 0)),
         planner_errors=int(counters.get("planner_errors", 0)),
         hold=out.get("hold"),
+        withdrawal=out.get("withdrawal"),
     )
 
 
