@@ -147,8 +147,15 @@ class ControlConfig:
     predictive_oct_pupil_noise_um: float = _f(gt=0, le=10_000)
     # an apex farther than this from the estimate is another surface, not fused
     predictive_oct_gate_mm: float = _f(gt=0, le=10)
-    # ... and none while the pupil lies farther than this from the scanner's axis (laterally)
-    predictive_oct_lateral_mm: float = _f(gt=0, le=15)
+    # ... and none while the beam lies farther than this from the apex (laterally; the galvos'
+    # aim against the pupil, control/oct_beam.py), whose sag off the apex, on a cornea of
+    # `predictive_oct_cornea_radius_mm`, is taken off the measurement
+    predictive_oct_beam_offset_mm: float = _f(gt=0, le=15)
+    predictive_oct_cornea_radius_mm: float = _f(gt=1, le=50)
+    # a lateral manoeuvre raises x's too, and the pupil's depth then counts at its precision
+    predictive_onset_coupled: bool
+    # the robot's x setpoint low-passed with this time constant (0: not; control/axial_follow.py)
+    predictive_robot_axial_tau_ms: float = _f(ge=0, le=1000)
     aligned_tolerance_mm: float = _f(gt=0)
     aligned_axial_tolerance_mm: float = _f(gt=0)
     aligned_hold_s: float = _f(ge=0)

@@ -48,11 +48,13 @@ import numpy as np
 
 from octbot.config import AIMING_MODES, COMPENSATED_MODE, PREDICTIVE_MODE, Config
 from octbot.control.aiming import AimingCompensator
+from octbot.control.axial_follow import eased_x_mm
 from octbot.control.behaviour import BehaviourMonitor
 from octbot.control.estimator import EyeEstimator, Measurement
 from octbot.control.faults import FaultMonitor
 from octbot.control.laws import MovingAverage, aiming, eye_setpoint, pupil_setpoint
 from octbot.control.oct_axial import OctAxial
+from octbot.control.oct_beam import BeamHistory, sag_mm
 from octbot.control.predictor import ScannerPredictor
 from octbot.control.safety import Command, SafetySupervisor
 from octbot.control.state_machine import TrackingState, next_state
@@ -148,6 +150,7 @@ class Controller:
         self._pupil_fed_t: float | None = None
         self._pupil_depth: float | None = None
         self._robot_velocity = np.zeros(3)  # the eye velocity fed to the robot, low-passed
+        self._robot_axial_mm: tuple[float, float] | None = None  # (t_s, the eased x setpoint)
         self._modelling = c.mode == PREDICTIVE_MODE  # the scanner's model is fed (this cycle)
         # the patient's behaviour (control/behaviour.py)
         self.behaviour = BehaviourMonitor(cfg.behaviour)
@@ -158,6 +161,10 @@ class Controller:
         self._hold_place: dict[int, Vec] | None = None
         self._last_aim: tuple[tuple[float, float], float] = ((0.0, 0.0), c.stage_neutral_mm)
         self.oct_axial = OctAxial(c)  # the OCT's apex depth into the estimate (issue 14 item 2)
+        self._onset_coupled = c.predictive_onset_coupled
+        if self._onset_coupled:
+            self.estimator.coupled_from = (1, 2)
+        self.oct_beam = BeamHistory(c.predictive_galvo_lead_ms * 1e-3)  # the beam on the cornea
 
     # ------------------------------------------------------------------------------ inputs
     def _take_eye_samples(self, inp: ControlInput) -> tuple[bool, float | None, float | None]:
@@ -285,14 +292,20 @@ class Controller:
             self.average.clear()  # stale samples must not steer the next approach
             self._reset_estimate()
         predictive = inp.mode == PREDICTIVE_MODE
-        # the OCT's apex only while the beam is aimed near the apex (the pupil within
-        # predictive_oct_lateral_mm of the axis): off it the B-scan's surface is deeper by the
-        # cornea's sag, then the sclera, the iris or the lens
-        on_apex = p is not None and math.hypot(p[1], p[2]) <= c.predictive_oct_lateral_mm
+        # the OCT's apex only while the beam is aimed near the apex (the galvos' aim within
+        # predictive_oct_beam_offset_mm of the pupil's apex, control/oct_beam.py): off it the
+        # B-scan's surface is deeper by the cornea's sag (taken off), farther off the sclera, the
+        # iris or the lens
+        beam = (self.oct_beam.pupil(inp.pupil[1].t_s, float(p[1]), float(p[2]))  # type: ignore[index]
+                if predictive and p is not None else None)
+        on_apex = beam is not None and math.hypot(*beam) <= c.predictive_oct_beam_offset_mm
         if predictive and on_apex and robot_ok and inp.apex is not None and (
             self.estimator.initialized
         ):
-            self.oct_axial.take(inp.apex, self.estimator, self._scanner_at, robot)  # type: ignore[arg-type]
+            off = self.oct_beam.offset_at(inp.apex[1].t_s) or beam
+            sag = sag_mm(off[0], off[1], c.predictive_oct_cornea_radius_mm)  # type: ignore[index]
+            self.oct_axial.take(inp.apex, self.estimator, self._scanner_at, robot,  # type: ignore[arg-type]
+                                sag_mm=sag)
         elif predictive and not on_apex:
             self.oct_axial.release()
         if predictive:
@@ -363,6 +376,8 @@ class Controller:
             self._disagree_since = None
         else:
             self._last_aim = (galvo, stage)
+        if predictive:
+            self.oct_beam.sent(inp.t_s, galvo)
         aligned = self._aligned(inp.t_s, error, inp.mode)
         target = self.supervisor.allowed_target(setpoint, nearest_x)
         proposed = self.trajectory.next(target)
@@ -407,10 +422,12 @@ class Controller:
     def _reset_estimate(self) -> None:
         self.estimator.reset()
         self.oct_axial.reset()
+        self.oct_beam.reset()
         self._pupil_fed_seq = None
         self._pupil_fed_t = None
         self._pupil_depth = None
         self._robot_velocity = np.zeros(3)
+        self._robot_axial_mm = None
 
     def _take_pupil(self, inp: ControlInput, p: Vec, robot: RobotFeedback) -> None:
         """A new pupil frame into the estimate: the apex in the robot frame, from the scanner where
@@ -442,7 +459,8 @@ class Controller:
             axial_var[0] = self._pupil_var[0]
             t_depth = t_c - self.cfg.control.predictive_pupil_depth_age_ms * 1e-3
             # the OCT leading the axis: the pupil's depth at its accuracy (control/oct_axial.py)
-            axial_var[0] = self.oct_axial.pupil_depth_var(t_depth, axial_var[0])
+            if not (self._onset_coupled and self.estimator.maneuvering(0, t_c)):
+                axial_var[0] = self.oct_axial.pupil_depth_var(t_depth, axial_var[0])
             # the scanner where it was then: a moving robot would otherwise read as eye motion,
             # which the robot, following the estimate, would then chase
             at_depth = self._scanner_at(t_depth, robot)
@@ -478,7 +496,16 @@ class Controller:
         c = self.cfg.control
         a = c.period_s / (c.predictive_robot_velocity_tau_s + c.period_s)
         self._robot_velocity = self._robot_velocity + a * (vel - self._robot_velocity)
-        return pos + self._robot_velocity * self._robot_lead_s - self._standoff
+        sp = pos + self._robot_velocity * self._robot_lead_s - self._standoff
+        # eased toward the patient (control/axial_follow.py): the reference arm cannot reverse
+        # as fast as the robot catches up a pursuit's onset
+        # (restarted where the last cycle did not ease: another state's setpoint came between)
+        last = self._robot_axial_mm
+        prev = last[1] if last is not None and t_s - last[0] <= 1.5 * c.period_s else None
+        x = eased_x_mm(prev, float(sp[0]), c.period_s, c.predictive_robot_axial_tau_ms * 1e-3)
+        self._robot_axial_mm = (t_s, x)
+        sp[0] = x
+        return sp
 
     def _predicted_aim(self, t_s: float, p: Vec) -> Vec:
         """The apex relative to the focal point when the galvo offset (y, z) and the stage (x)

@@ -100,6 +100,9 @@ class EyeEstimator:
         self._post: list[_Posterior] = []  # posterior after each of _meas
         self._base: _Posterior | None = None  # the state before the oldest kept measurement
         self.dropped_late = 0  # measurements older than the kept history
+        # axes whose manoeuvre raises `coupled_axis` too (None: each axis on its own)
+        self.coupled_from: tuple[int, ...] | None = None
+        self.coupled_axis = 0
 
     # ------------------------------------------------------------------------------ state
     @property
@@ -175,6 +178,8 @@ class EyeEstimator:
         # state needs a few more at the raised bandwidth)
         nu2 = (m.z_mm - x[:, 0]) ** 2
         outside = nu2 > self.gate2 * (p[:, 0, 0] + m.var_mm2)
+        if self.coupled_from is not None and np.any(outside[list(self.coupled_from)]):
+            outside[self.coupled_axis] = True
         until = np.where(outside, m.t_s + self.maneuver_hold_s, prior.maneuver_until_s)
         raised = until >= m.t_s
         if np.any(raised):
@@ -224,6 +229,12 @@ class EyeEstimator:
             pos = pos + 0.5 * x[:, 2] * h * h
             vel = vel + x[:, 2] * h
         return pos, vel
+
+    def maneuvering(self, axis: int, t_s: float) -> bool:
+        """Whether `axis`' raised process noise (a manoeuvre) holds at `t_s` in the newest
+        posterior."""
+        post = self._newest()
+        return post is not None and t_s <= float(post.maneuver_until_s[axis])
 
     def position_sd_mm(self) -> Vec | None:
         post = self._newest()

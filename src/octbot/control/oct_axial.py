@@ -23,9 +23,12 @@ altogether made the loop ring after steps (measured: 120–340 µm axial accurac
 axial`), the OCT's 39 Hz then the only axial input. Without the OCT, the pupil tracker's density
 and depth carry the axis as before. A B-scan without a surface (out of the window, no eye, a
 blink), farther than `predictive_oct_gate_mm` from the estimate, or taken while the pupil lies
-more than `predictive_oct_lateral_mm` off the axis is not fused, and the last of these releases
-the axis to the pupil at once (a pursuit's onset throws the beam off the apex: the OCT's slow
-filter would miss its axial onset).
+with the beam more than `predictive_oct_beam_offset_mm` off the apex is not fused, and the last
+of these releases the axis to the pupil at once. The beam's offset is the galvos' aim against the
+pupil, not the pupil against the robot's axis (control/oct_beam.py): a pursuit's onset throws the
+pupil off the axis while the galvos keep the beam on the apex, and releasing the OCT there left
+the onset to the pupil tracker's lagging depth. Within the gate the B-scan's surface is deeper
+than the apex by the cornea's sag across the line, which is taken off (oct_beam.sag_mm).
 """
 
 from __future__ import annotations
@@ -86,8 +89,9 @@ class OctAxial:
 
     def take(self, item: tuple[int, ApexMeasurement], estimator: EyeEstimator,
              scanner_at: Callable[[float, RobotFeedback], Vec | None],
-             robot: RobotFeedback) -> bool:
-        """A new apex measurement into the estimate; True when fused."""
+             robot: RobotFeedback, sag_mm: float = 0.0) -> bool:
+        """A new apex measurement into the estimate; True when fused. `sag_mm`: how much deeper
+        than the apex the B-scan's surface lay, the beam being off it (control/oct_beam.py)."""
         if not self.enabled:
             return False
         seq, m = item
@@ -104,7 +108,7 @@ class OctAxial:
         if pred is None:
             return False
         z = pred[0].copy()  # y, z: the estimate's own (they carry no weight)
-        z[0] = float(scanner[0]) + m.distance_mm
+        z[0] = float(scanner[0]) + m.distance_mm - sag_mm
         if abs(z[0] - pred[0][0]) > self._gate_mm:
             # another surface than the apex (the window holds the iris or the lens when the
             # cornea has left it at the top), or a mirror image: not this eye's apex
