@@ -117,3 +117,29 @@ def test_the_eased_setpoint_moves_from_where_it_was_toward_the_target(
         # by one cycle's share of the way: 4 ms against tau + 4 ms
         assert math.isclose(abs(x - prev), abs(target - prev) * 0.004 / (tau_s + 0.004),
                             rel_tol=1e-6, abs_tol=1e-9)
+
+
+def test_a_lateral_manoeuvre_raises_the_axial_axis_too_when_coupled(cfg: config.Config) -> None:
+    from octbot.control.estimator import Measurement
+
+    c = cfg.control
+
+    def x_raised(coupled: bool) -> tuple[bool, bool]:
+        """Whether x's manoeuvre held (before, after) the head starts at 27 mm/s in y."""
+        est = EyeEstimator(np.array(c.predictive_jerk_psd_mm2_s5), 0.2, 0.05,
+                           c.predictive_maneuver_gate_sigma, c.predictive_maneuver_q_factor,
+                           c.predictive_maneuver_hold_ms * 1e-3)
+        est.coupled_from = (1, 2) if coupled else None
+        var = np.array([1e6, 0.0063**2, 0.0063**2])  # a pupil frame: lateral only
+        before = after = False
+        for n in range(200):
+            t = n * 0.0043
+            est.add(Measurement(t, np.array([400.0, max(t - 0.5, 0.0) * 27.0, 0.0]), var))
+            if t < 0.5:
+                before = before or est.maneuvering(0, t)
+            else:
+                after = after or est.maneuvering(0, t)
+        return before, after
+
+    assert x_raised(True) == (False, True)
+    assert x_raised(False) == (False, False)
