@@ -116,6 +116,14 @@ class ControlConfig:
     predictive_maneuver_gate_sigma: float = _f(gt=0, le=100)
     predictive_maneuver_q_factor: float = _f(ge=1, le=1e9)
     predictive_maneuver_hold_ms: float = _f(ge=0, le=1000)
+    # the noise each tracker actually shows, learned from its innovations (control/
+    # innovation_noise.py), for the manoeuvre gate's σ: a running median over this window (0: not
+    # learned), acting once it holds this many of a tracker's measurements
+    predictive_noise_window_s: float = _f(ge=0, le=60)
+    predictive_noise_min_samples: int = _f(ge=1, le=100_000)
+    # ... and a manoeuvre too: this many measurements in a row beyond the gate of the configured
+    # noise, on one side (0: never by persistence)
+    predictive_maneuver_persist_frames: int = _f(ge=0, le=1000)
     # the trackers' measurement noise (1σ, per robot-frame axis x, y, z), µm
     predictive_pupil_noise_um: Vec3 = field(metadata=bounds(gt=0, le=10_000))
     predictive_eye_noise_um: Vec3 = field(metadata=bounds(gt=0, le=10_000))

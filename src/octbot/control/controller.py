@@ -135,6 +135,9 @@ class Controller:
             np.array(c.predictive_jerk_psd_mm2_s5), c.predictive_history_s,
             c.predictive_max_horizon_s, c.predictive_maneuver_gate_sigma,
             c.predictive_maneuver_q_factor, c.predictive_maneuver_hold_ms * 1e-3,
+            noise_window_s=c.predictive_noise_window_s,
+            noise_min_samples=c.predictive_noise_min_samples,
+            maneuver_persist_frames=c.predictive_maneuver_persist_frames,
         )
         self.scanner = ScannerPredictor(
             c.predictive_robot_lag_ms * 1e-3, c.predictive_robot_tau_ms * 1e-3, c.period_s
@@ -184,7 +187,9 @@ class Controller:
                     recent.append((est.t_s, np.asarray(target)))
                     self.average.push(np.asarray(target))
                     if inp.mode == PREDICTIVE_MODE and not self._pupil_led(est.t_s):
-                        self.estimator.add(Measurement(est.t_s, np.asarray(target), self._eye_var))
+                        self.estimator.add(Measurement(
+                            est.t_s, np.asarray(target), self._eye_var, source=f"eye{cam}"
+                        ))
                 xs = [float(e[0]) for e in (target, other) if e is not None and _finite(e)]
                 tx = float(target[0]) if target_ok else None  # type: ignore[index]
                 self._judged[cam] = (est.t_s, target_ok, min(xs) if xs else None, tx)
@@ -434,7 +439,9 @@ class Controller:
         # the offset frame's own time. A held depth fused again as new would read as motion.
         lateral_var = self._pupil_var.copy()
         lateral_var[0] = UNMEASURED_VAR
-        if self.estimator.add(Measurement(t_c, apex, lateral_var, reset_position=gap)):
+        if self.estimator.add(
+            Measurement(t_c, apex, lateral_var, reset_position=gap, source="pupil")
+        ):
             self._pupil_fed_t = t_c if self._pupil_fed_t is None else max(self._pupil_fed_t, t_c)
         if gap or p[0] != self._pupil_depth:
             self._pupil_depth = float(p[0])
@@ -448,7 +455,7 @@ class Controller:
             at_depth = self._scanner_at(t_depth, robot)
             if at_depth is not None:
                 depth_apex = at_depth + self._standoff + p
-                self.estimator.add(Measurement(t_depth, depth_apex, axial_var))
+                self.estimator.add(Measurement(t_depth, depth_apex, axial_var, source="pupil"))
 
     def _pupil_led(self, t_s: float) -> bool:
         """Whether the pupil tracker was feeding the estimate at `t_s`: then the eye cameras'

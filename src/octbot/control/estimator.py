@@ -19,6 +19,11 @@ the kept history (`history_s`) is dropped and counted.
 The process noise is raised on an axis whose innovation lies beyond a gate (a manoeuvre: the eye
 starts a step): low noise while the eye holds still or drifts, the bandwidth of a fast filter
 while it jumps.
+The gate's σ is the noise each tracker shows, learned from its innovations
+(control/innovation_noise.py), never below the configured figure: on noisier cameras than Table
+I's, a 4σ gate on the configured noise would trip on noise. Innovations beyond the configured
+noise's gate `maneuver_persist_frames` times in a row on one side are a manoeuvre too: noise is
+white, motion the model misses is not.
 
 A tracker that drops out leaves the estimate predicting from its last measurements; `predict`
 extrapolates at most `max_horizon_s` past the newest one (beyond it, the position extrapolated so
@@ -35,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from octbot.control.innovation_noise import WEIGHTLESS_VAR_MM2, InnovationScale
 from octbot.state import Vec
 
 Arr = NDArray[np.float64]
@@ -64,6 +70,9 @@ class Measurement:
     z_mm: Vec  # apex, robot frame
     var_mm2: Vec  # per-axis measurement variance
     reset_position: bool = False  # a tracker re-acquired: take its position, keep the velocity
+    # which tracker measured it: the noise each one actually shows is learned apart
+    # (control/innovation_noise.py)
+    source: str = ""
 
 
 @dataclass
@@ -72,6 +81,13 @@ class _Posterior:
     x: Arr  # (3 axes, 3 states)
     p: Arr  # (3 axes, 3, 3)
     maneuver_until_s: Arr  # per axis: the raised process noise holds until then
+    # per axis: ν / √(P⁻ + R), the innovation normalized by the configured noise's innovation
+    # spread (None: no innovation, the first measurement or a reset)
+    innovation: Arr | None = None
+    gated: Arr | None = None  # per axis: the innovation lay beyond the gate
+    # per axis: how many measurements in a row lay beyond the configured noise's gate, on one
+    # side (signed: the side); None: none yet
+    run: Arr | None = None
 
 
 class EyeEstimator:
@@ -87,6 +103,9 @@ class EyeEstimator:
         maneuver_hold_s: float = 0.02,
         initial_velocity_sd_mm_s: float = 100.0,
         initial_accel_sd_mm_s2: float = 3000.0,
+        noise_window_s: float = 0.0,
+        noise_min_samples: int = 1,
+        maneuver_persist_frames: int = 0,
     ) -> None:
         self.q = np.broadcast_to(np.asarray(jerk_psd_mm2_s5, dtype=float), (3,)).copy()
         self.history_s = history_s
@@ -100,6 +119,14 @@ class EyeEstimator:
         self._post: list[_Posterior] = []  # posterior after each of _meas
         self._base: _Posterior | None = None  # the state before the oldest kept measurement
         self.dropped_late = 0  # measurements older than the kept history
+        # the noise the trackers show, learned from the innovations (0 s: not learned): the
+        # gate's σ. Not the gain's: weighing the measurements by it as well was measured worse
+        # (a 735 µm step peak for 528; 128 µm physiologic axial RMS for 46, in twice the noise)
+        self.noise = (
+            InnovationScale(noise_window_s, noise_min_samples) if noise_window_s > 0 else None
+        )
+        self.persist_frames = maneuver_persist_frames
+        self.gated = 0  # innovations beyond the gate (axes × measurements)
 
     # ------------------------------------------------------------------------------ state
     @property
@@ -116,6 +143,8 @@ class EyeEstimator:
         self._meas.clear()
         self._post.clear()
         self._base = None
+        if self.noise is not None:
+            self.noise.reset()
 
     def _newest(self) -> _Posterior | None:
         return self._post[-1] if self._post else self._base
@@ -150,6 +179,13 @@ class EyeEstimator:
         for meas in rest:
             post = self._fuse(post, meas)
             self._post.append(post)
+        # the new measurement's own innovation, once (those fused again after it are counted
+        # when they arrived)
+        new = self._post[i]
+        if self.noise is not None and new.innovation is not None:
+            self.noise.add(m.source, m.t_s, new.innovation, m.var_mm2)
+        if new.gated is not None:
+            self.gated += int(np.count_nonzero(new.gated))
         self._prune()
         return True
 
@@ -173,8 +209,24 @@ class EyeEstimator:
         # follows a step within a frame or two instead of lagging it by the low-noise bandwidth
         # (held for a while: the first frames of a step correct the position, the acceleration
         # state needs a few more at the raised bandwidth)
-        nu2 = (m.z_mm - x[:, 0]) ** 2
-        outside = nu2 > self.gate2 * (p[:, 0, 0] + m.var_mm2)
+        nu = m.z_mm - x[:, 0]
+        nu2 = nu**2
+        s_cfg = p[:, 0, 0] + m.var_mm2  # the innovation variance the configured noise implies
+        # ... and the one the innovations show (control/innovation_noise.py): the gate's σ
+        lam = None if self.noise is None else self.noise.factor(m.source)
+        s_seen = s_cfg if lam is None else lam * s_cfg
+        outside = nu2 > self.gate2 * s_seen
+        # persistence: beyond the configured noise's gate on `persist_frames` measurements in a
+        # row, on one side, is motion the model misses (a fast sine's lag), not noise, which is
+        # white: a manoeuvre even when the learned noise has grown with that motion's innovations
+        side = np.where(nu2 > self.gate2 * s_cfg, np.sign(nu), 0.0)
+        run = np.zeros(3) if prior.run is None else prior.run
+        run = np.where(side == 0.0, 0.0, np.where(np.sign(run) == side, run + side, side))
+        # an axis the measurement does not measure neither extends nor breaks a run
+        run = np.where(m.var_mm2 < WEIGHTLESS_VAR_MM2, run, prior.run if prior.run is not None
+                       else 0.0)
+        if self.persist_frames > 0:
+            outside = outside | (np.abs(run) >= self.persist_frames)
         until = np.where(outside, m.t_s + self.maneuver_hold_s, prior.maneuver_until_s)
         raised = until >= m.t_s
         if np.any(raised):
@@ -191,13 +243,13 @@ class EyeEstimator:
             p[:, 0, :] = 0.0
             p[:, :, 0] = 0.0
             p[:, 0, 0] = m.var_mm2
-            return _Posterior(m.t_s, x, p, until)
+            return _Posterior(m.t_s, x, p, until, run=run)
         s = p[:, 0, 0] + m.var_mm2  # innovation variance per axis (H = [1, 0, 0])
         k = p[:, :, 0] / s[:, None]  # (3 axes, 3)
         x = x + k * (m.z_mm - x[:, 0])[:, None]
         p = p - k[:, :, None] * p[:, 0, None, :]
         p = 0.5 * (p + np.transpose(p, (0, 2, 1)))  # keep it symmetric against rounding
-        return _Posterior(m.t_s, x, p, until)
+        return _Posterior(m.t_s, x, p, until, nu / np.sqrt(s_cfg), outside, run)
 
     def _prune(self) -> None:
         newest = self._post[-1].t_s

@@ -115,7 +115,7 @@ class OctAxial:
         # burst after each command, so it may lie anywhere in between: uniformly, span/√12 (1σ;
         # measured in a 20 mm/s pursuit: 26 µm sd for a 164 µm mean span, a sixth)
         var[0] += m.stage_span_mm**2 / 12.0
-        if not estimator.add(Measurement(m.t_s, z, var)):
+        if not estimator.add(Measurement(m.t_s, z, var, source="oct")):
             return False
         self.fused += 1
         self.last_found_t_s = (m.t_s if self.last_found_t_s is None
