@@ -11,15 +11,16 @@ amplifies it (measured: a 5 mm step never settled, ±200–400 µm spikes for 3 
 
 Covariance matching, per tracker (the measurement's `source`: "pupil", "oct", "eye0", "eye1") and
 axis: u = ν / √(P⁻ + R) — ν the innovation, P⁻ the prior's position variance, R the configured
-variance — is N(0, 1) when R is right, and the second difference of successive u's, squared over
-6, is then χ²(1)-distributed (median 0.455). λ = median(that over the window) / 0.455 is how much
+variance — is N(0, 1) when R is right, and the third difference of successive u's, squared over
+20, is then χ²(1)-distributed (median 0.455). λ = median(that over the window) / 0.455 is how much
 larger the innovations' white part really is than the filter assumes, and the gate takes
-√λ·σ for its σ. The second difference, not u² itself: the eye's motion leaves errors the motion
+√λ·σ for its σ. The third difference, not u² itself: the eye's motion leaves errors the motion
 model misses (a 16 Hz sine's lag in the sweep, a pursuit's onset) that are smooth from frame to
-frame, and they cancel in it: at f Hz and r measurements a second it keeps (2·sin(πf/r))² of
-their amplitude (0.19 for 16 Hz at 230 fps), white noise all of it (the 6 normalizes it).
-Measured with u² itself: the nominal sweep's rejection bandwidth fell from 16.8 to 12.3 Hz, the
-sine's lag learned as noise and no longer gated.
+frame, and they cancel in it: at f Hz and r measurements a second it keeps (2·sin(πf/r))³ of
+their amplitude (0.08 for 16 Hz at 230 fps), white noise all of it (the 20 normalizes it).
+Measured, the nominal sweep's rejection bandwidth (16.8 Hz with the configured noise): 12.3 Hz
+with u² itself (the sine's lag learned as noise and no longer gated), 16.3 with second
+differences, 16.5 with third.
 
 A median, not a mean: a step's or a saccade's innovations are a few frames of hundreds of σ; they
 would inflate a mean, not a median while they are under half the window. Never below the
@@ -30,6 +31,7 @@ window's luck would gate on noise again.
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 
 import numpy as np
@@ -42,6 +44,16 @@ CHI2_1_MEDIAN = 0.45493642311957283
 # a measurement variance this large carries no weight: the placeholder for an axis the tracker
 # does not measure (controller.UNMEASURED_VAR, 1e6 mm²); such an axis' innovation says nothing
 WEIGHTLESS_VAR_MM2 = 1e3
+# the noise is read in the innovations' third differences (module doc): at the filter's 17 Hz
+# bandwidth (sim.toml, predictive_jerk_psd_mm2_s5) and the pupil tracker's 230 fps, an error the
+# motion model leaves keeps (2·sin(π·17/230))³ = 0.10 of its amplitude in them (−20 dB; second
+# differences: 0.21); a higher order would spread each outlier over more of the window
+DIFFERENCE_ORDER = 3
+DIFFERENCE_WEIGHTS = np.array(
+    [(-1.0) ** j * math.comb(DIFFERENCE_ORDER, j) for j in range(DIFFERENCE_ORDER + 1)]
+)
+# ... and white noise of unit variance has this variance in them (Σ weights² = C(6, 3) = 20)
+DIFFERENCE_POWER = float(DIFFERENCE_WEIGHTS @ DIFFERENCE_WEIGHTS)
 
 
 class _RunningMedian:
@@ -77,7 +89,7 @@ class InnovationScale:
         self.min_samples = min_samples
         self._medians: dict[str, list[_RunningMedian]] = {}
         self._factor: dict[str, Arr] = {}
-        # per source: its last two normalized innovations, per axis (the newest first)
+        # per source: its last DIFFERENCE_ORDER + 1 normalized innovations, per axis (newest first)
         self._last: dict[str, Arr] = {}
 
     def reset(self) -> None:
@@ -93,21 +105,22 @@ class InnovationScale:
     def add(self, source: str, t_s: float, innovation: Arr, var_mm2: Arr) -> None:
         """One measurement's innovation per axis, normalized by the configured noise's innovation
         spread (ν / √(P⁻ + R)); the axes it does not measure (`var_mm2` ≥ WEIGHTLESS_VAR_MM2)
-        are left out. What enters the median is the second difference of the source's last
-        three, squared over 6 (χ²(1) for white innovations; a smooth one cancels: module doc)."""
+        are left out. What enters the median is the third difference of the source's last
+        four, squared over 20 (χ²(1) for white innovations; a smooth one cancels: module doc)."""
         medians = self._medians.setdefault(
             source, [_RunningMedian(self.window_s) for _ in range(3)]
         )
-        last = self._last.setdefault(source, np.full((2, 3), np.nan))
+        last = self._last.setdefault(source, np.full((DIFFERENCE_ORDER + 1, 3), np.nan))
         f = self.factor(source).copy()
         for i in range(3):
             if var_mm2[i] >= WEIGHTLESS_VAR_MM2 or not np.isfinite(innovation[i]):
                 continue
-            u1, u2 = last[0, i], last[1, i]
-            last[1, i], last[0, i] = u1, innovation[i]
-            if not np.isfinite(u2):
+            last[1:, i] = last[:-1, i].copy()
+            last[0, i] = innovation[i]
+            if not np.isfinite(last[-1, i]):
                 continue
-            medians[i].add(t_s, float(innovation[i] - 2.0 * u1 + u2) ** 2 / 6.0)
+            d = float(DIFFERENCE_WEIGHTS @ last[:, i])
+            medians[i].add(t_s, d * d / DIFFERENCE_POWER)
             if len(medians[i]) >= self.min_samples:
                 f[i] = max(1.0, medians[i].median() / CHI2_1_MEDIAN)
         self._factor[source] = f
