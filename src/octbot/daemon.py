@@ -163,6 +163,14 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
     spectra from the world's geometry, fed from the event loop (`GeometryFeed`); the AlazarTech
     card's come from the card. In its own process (`daemon.oct_process`) or in this one."""
     realtime = cfg.daemon.realtime and clock.thread_safe
+    # issue 14 item 3: the engine re-acquires the B-scans a blink spoils where `[behaviour]`
+    # applies to the mode (the paper's modes: one pass, volumes as before)
+    rescan = cfg.behaviour.applies(cfg.control.mode)
+    spoil = None
+    if rescan:
+        from octbot.oct.spoil import tracker_for
+
+        spoil = tracker_for(cfg.oct, cfg.behaviour)
     # the live cross's apex into state.apex (oct/apex.py): the distances it is measured from
     axial = (cfg.control.working_distance_mm, cfg.control.stage_neutral_mm)
     match cfg.rig.digitizer:
@@ -174,7 +182,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
                 from octbot.sim.digitizer import process_digitizer
 
                 proc = OctProcess(cfg, state, process_digitizer, live=cfg.daemon.oct_live,
-                                  realtime=realtime)
+                                  realtime=realtime, rescan=rescan)
                 rig.helpers.append(GeometryFeed(sim_world(), clock, proc.feed))  # type: ignore[arg-type]
                 return proc
             from octbot.oct.service import OctService
@@ -187,7 +195,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
                 GeometryFeed(sim_world(), clock, recorder.record)  # type: ignore[arg-type]
             )
             return OctService(cfg.oct, digitizer, state, live=cfg.daemon.oct_live,
-                              ready=lambda: not recorder.empty, axial=axial)
+                              ready=lambda: not recorder.empty, axial=axial, spoil=spoil)
         case AlazarBackend() as card:
             from octbot.oct.digitizer_source import alazar_process_digitizer
 
@@ -195,7 +203,7 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
                 from octbot.oct.process import OctProcess
 
                 return OctProcess(cfg, state, alazar_process_digitizer,
-                                  live=cfg.daemon.oct_live, realtime=realtime)
+                                  live=cfg.daemon.oct_live, realtime=realtime, rescan=rescan)
             from octbot.hw.alazar import AlazarDigitizer
             from octbot.oct.digitizer_source import DigitizerSource
             from octbot.oct.service import OctService
@@ -204,7 +212,8 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
             # PreciseClock, readable from any thread)
             source = DigitizerSource(AlazarDigitizer(card, clock), card.timeout_s,
                                      samples_per_ascan=cfg.oct.samples_per_ascan)
-            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live, axial=axial)
+            return OctService(cfg.oct, source, state, live=cfg.daemon.oct_live, axial=axial,
+                              spoil=spoil)
 
 
 def build_rig(cfg: Config, clock: Clock, state: SharedState) -> Rig:

@@ -24,6 +24,7 @@ import numpy as np
 
 from octbot.config import Config
 from octbot.experiments import metrics as m
+from octbot.oct.spoil import RescanQueue, rescan_limit
 
 TRACK_PUPIL = 2  # harness.STATES.index("TrackPupil")
 RECOVERY = 0
@@ -65,33 +66,23 @@ def acquire(a: dict[str, np.ndarray], t0_s: float, cfg: Config, *, reacquire: bo
     if not reacquire:
         return Acquisition(t0_s, t_end, times, 0, True, None)
     bad = _bad_slots(a, t0_s, n, bs)
-    spoiled = bad.copy()
-    margin = cfg.behaviour.reacquire_margin_bscans
-    for k in np.flatnonzero(bad):
-        spoiled[max(k - margin, 0) : k] = True
-    queue = [int(k) for k in np.flatnonzero(spoiled)]
     if withdrew(t0_s, t_end):
         return Acquisition(t0_s, t_end, times, 0, False, "withdrawn during the volume")
-    limit = math.floor(cfg.behaviour.reacquire_max_fraction * n)
-    made = 0
+    # the rule, as the engine runs it (oct/spoil.py)
+    q = RescanQueue(bad, cfg.behaviour.reacquire_margin_bscans,
+                    rescan_limit(n, cfg.behaviour.reacquire_max_fraction))
     t = t_end
-    recent: list[int] = []
-    while queue:
-        if made >= limit:
-            return Acquisition(t0_s, t, times, made, False, "re-scans past the limit")
-        k = queue.pop(0)
+    while q:
+        if q.over_limit:
+            return Acquisition(t0_s, t, times, q.made, False, "re-scans past the limit")
+        k = q.pop()
         times[k] = t
         bad_now = bool(_bad_slots(a, t, 1, bs)[0])
         if withdrew(t, t + bs):
-            return Acquisition(t0_s, t + bs, times, made + 1, False, "withdrawn during re-scans")
-        if bad_now:
-            # this one and the margin before it go round again
-            back = recent[-margin:] if margin else []
-            queue.extend([j for j in back if j not in queue] + [k])
-        recent = [*recent, k][-max(margin, 1):]
-        made += 1
+            return Acquisition(t0_s, t + bs, times, q.made + 1, False, "withdrawn during re-scans")
+        q.done(k, bad_now)
         t += bs
-    return Acquisition(t0_s, t, times, made, True, None)
+    return Acquisition(t0_s, t, times, q.made, True, None)
 
 
 def score_slots(a: dict[str, np.ndarray], acq: Acquisition, cfg: Config) -> dict[str, Any]:

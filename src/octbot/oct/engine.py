@@ -18,6 +18,11 @@
 - Results are published through `Latest` holders (thread-safe: the daemon polls them or waits with
   `wait_newer`) and optional callbacks. Callbacks run on a worker thread: keep them short; to reach
   asyncio use `loop.call_soon_threadsafe`. The engine knows nothing of SharedState.
+- With a `SpoilTracker` (`spoil`, fed with the control status by the daemon: oct/service.py,
+  oct/process.py), a volume's spoiled B-scans are acquired again after its last slot
+  (`_rescan`; the rule in oct/spoil.py): the volume completes only after them, with their data in
+  its rows; a volume during which the controller withdraws, or whose re-scans pass the limit, is
+  delivered flagged `abandoned` (not `complete`), never raised. Without one: one pass, as before.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from octbot.oct import scan as scan_patterns
 from octbot.oct.config import OctConfig
 from octbot.oct.processing import Processor, RollingBackground
 from octbot.oct.scan import RawBscan, ScanPattern
+from octbot.oct.spoil import STATUS_LAG_S, RescanQueue, SpoilTracker, rescan_limit
 from octbot.oct.volume import Volume, VolumeAssembler
 
 log = logging.getLogger(__name__)
@@ -116,6 +122,7 @@ class OctEngine:
         on_bscan: Callable[[BScan], None] | None = None,
         on_volume: Callable[[Volume], None] | None = None,
         live_pattern: ScanPattern | None = None,
+        spoil: SpoilTracker | None = None,
     ) -> None:
         self.cfg = cfg
         self.source = source
@@ -123,6 +130,7 @@ class OctEngine:
         self.pace = pace
         self.on_bscan = on_bscan
         self.on_volume = on_volume
+        self.spoil = spoil  # None: no re-scans (the paper's modes)
         self.background = RollingBackground(cfg.samples_per_ascan, cfg.background_bscans)
         self.pixel_mm = Processor(cfg, self.background).pixel_mm
         self.latest_bscan: Latest[BScan] = Latest()
@@ -140,7 +148,8 @@ class OctEngine:
         self._next_volume_id = 1
         self._seq = 0
         self._counts = {"submitted": 0, "processed": 0, "dropped": 0, "dropped_volume": 0,
-                        "skipped": 0, "volumes": 0, "errors": 0}
+                        "skipped": 0, "volumes": 0, "errors": 0, "rescans": 0,
+                        "volumes_abandoned": 0}
         self._busy_s = 0.0
         self._warm = 0  # workers that have planned their FFTs and compiled their kernels
         self._ready = threading.Event()
@@ -213,8 +222,9 @@ class OctEngine:
     def _new_volume(self, bscans: int, ascans: int, extent: tuple[float, float]) -> int:
         vid = self._next_volume_id
         self._next_volume_id += 1
+        # with re-scans to come, the acquisition thread seals it (`_rescan`)
         self._volumes[vid] = VolumeAssembler(vid, bscans, ascans, self.cfg.depth_pixels,
-                                             self.pixel_mm, extent)
+                                             self.pixel_mm, extent, sealed=self.spoil is None)
         self._futures[vid] = Future()
         return vid
 
@@ -265,6 +275,7 @@ class OctEngine:
             asm = self._volumes.get(raw.volume_id)
             if asm is not None and asm.drop(raw.index):
                 self._finish_volume(raw.volume_id)
+            self._accounted()
 
     def stats(self) -> dict[str, float]:
         with self._cond:
@@ -317,8 +328,16 @@ class OctEngine:
         self.latest_bscan.put(b)
         if self.on_bscan is not None:
             self.on_bscan(b)
-        if asm is not None and asm.add(raw.index, raw.t_s, raw.offset_mm):
-            self._finish_volume(asm.volume_id)
+        if asm is not None:
+            if asm.add(raw.index, raw.t_s, raw.offset_mm):
+                self._finish_volume(asm.volume_id)
+            self._accounted()
+
+    def _accounted(self) -> None:
+        """A volume B-scan was processed or dropped: wake `_wait_accounted`."""
+        if self.spoil is not None:
+            with self._cond:
+                self._cond.notify_all()
 
     def _finish_volume(self, vid: int) -> None:
         with self._cond:
@@ -327,6 +346,8 @@ class OctEngine:
             if asm is None:
                 return
             self._counts["volumes"] += 1
+            if asm.abandoned is not None:
+                self._counts["volumes_abandoned"] += 1
         vol = asm.result()
         self.latest_volume.put(vol)
         self.latest_mip.put(vol.mip)
@@ -395,11 +416,81 @@ class OctEngine:
                 return
             if not self.pace:
                 self._wait_for_room()
-            raw = self.source.read(pattern, b, t, volume_id=vid)
-            if raw.volume_id != vid:  # a source that ignores volume ids
-                raw = RawBscan(raw.data, raw.t_s, raw.pattern, raw.index, raw.offset_mm, vid,
-                               pattern.bscans, raw.meta)
-            self.submit(raw)
+            self._read_volume_bscan(vid, pattern, b, t)
+        if self.spoil is not None:
+            self._rescan(vid, pattern, t0, t0 + pattern.bscans * pattern.bscan_period_s)
+
+    def _read_volume_bscan(self, vid: int, pattern: ScanPattern, index: int, t_s: float) -> None:
+        assert self.source is not None
+        raw = self.source.read(pattern, index, t_s, volume_id=vid)
+        if raw.volume_id != vid:  # a source that ignores volume ids
+            raw = RawBscan(raw.data, raw.t_s, raw.pattern, raw.index, raw.offset_mm, vid,
+                           pattern.bscans, raw.meta)
+        self.submit(raw)
+
+    def _rescan(self, vid: int, pattern: ScanPattern, t0_s: float, t_end_s: float) -> None:
+        """After the first pass [t0_s, t_end_s): acquire its spoiled B-scans again (oct/spoil.py's
+        rule), then seal the volume (abandoned if the controller withdrew or the re-scans ran
+        past the limit). Returns early (the volume unsealed, its future cancelled by `stop`) only
+        when the engine stops."""
+        tracker = self.spoil
+        assert tracker is not None
+        asm = self._volumes.get(vid)
+        if asm is None:
+            return
+        bs, n = pattern.bscan_period_s, pattern.bscans
+        # the first pass processed: the workers write into the rows in place, and a re-scan of
+        # a row still being written would race it
+        if not self._wait_accounted(asm, None):
+            return
+        if self.pace and not self._wait_until(t_end_s + STATUS_LAG_S):  # the statuses are in
+            return
+        if tracker.withdrew(t0_s, t_end_s):
+            self._seal(vid, asm, "withdrawn during the volume")
+            return
+        bad = [tracker.spoiled(t0_s + b * bs, t0_s + (b + 1) * bs) for b in range(n)]
+        queue = RescanQueue(bad, tracker.margin_bscans, rescan_limit(n, tracker.max_fraction))
+        t_next = t_end_s
+        while queue:
+            if self._stop.is_set():
+                return
+            if queue.over_limit:
+                self._seal(vid, asm, "re-scans past the limit")
+                return
+            k = queue.pop()
+            if not self._wait_accounted(asm, k):  # its earlier re-scan, still being processed
+                return
+            t = max(t_next, self.now()) if self.pace else t_next
+            if self.pace and not self._wait_until(t + bs):
+                return
+            if not self.pace:
+                self._wait_for_room()
+            asm.reopen(k)
+            self._read_volume_bscan(vid, pattern, k, t)
+            with self._cond:
+                self._counts["rescans"] += 1
+            if self.pace and not self._wait_until(t + bs + STATUS_LAG_S):
+                return
+            if tracker.withdrew(t, t + bs):
+                self._seal(vid, asm, "withdrawn during re-scans")
+                return
+            queue.done(k, tracker.spoiled(t, t + bs))
+            t_next = t + bs
+        self._seal(vid, asm, None)
+
+    def _wait_accounted(self, asm: VolumeAssembler, index: int | None) -> bool:
+        """Wait until B-scan `index` (None: all) of `asm` is processed or dropped; False if
+        stopping."""
+        with self._cond:
+            while not asm.accounted_for(index):
+                if self._stop.is_set():
+                    return False
+                self._cond.wait(0.05)
+        return True
+
+    def _seal(self, vid: int, asm: VolumeAssembler, abandoned: str | None) -> None:
+        if asm.seal(abandoned):
+            self._finish_volume(vid)
 
     def _wait_for_room(self) -> None:
         """Unpaced acquisition (a recorded or simulated source with no real-time deadline) waits

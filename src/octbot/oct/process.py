@@ -5,7 +5,9 @@ the daemon's process every such stretch can delay the 4 ms loop's wake-up by up 
 switch interval. In a child process they cannot: the two meet only through two pipes.
 
 - parent → child: the beam geometry (recorded on the event loop's thread at the EGM rate, a small
-  tuple each) and the operator's commands (live on/off, acquire a volume, stop);
+  tuple each), the operator's commands (live on/off, acquire a volume, stop) and, when the engine
+  re-scans spoiled B-scans (`rescan`), each change of the control status's state (`("status",
+  t_s, state, withdrawing)`: the child's engine keeps its own `SpoilTracker`);
 - child → parent: each processed B-scan (uint8 image + metadata), each volume's MIP, middle B-scan
   and image metrics, and the engine's counters twice a second.
 
@@ -35,7 +37,7 @@ from octbot.config import Config
 from octbot.oct.apex import ApexPublisher
 from octbot.oct.processing import pixel_mm as processing_pixel_mm
 from octbot.oct.service import bscan_image, publish_bscan
-from octbot.state import BScanImage, SharedState, VolumeImages
+from octbot.state import BScanImage, ControlStatus, SharedState, Stamped, VolumeImages
 
 if TYPE_CHECKING:
     from octbot.oct.engine import RawSource
@@ -52,12 +54,14 @@ DigitizerFactory = Callable[[Config], "tuple[RawSource, Callable[[object], None]
 
 
 def _child(
-    cfg: Config, make_digitizer: DigitizerFactory, geom: Connection, out: Connection
+    cfg: Config, make_digitizer: DigitizerFactory, geom: Connection, out: Connection,
+    rescan: bool = False,
 ) -> None:
     from octbot.oct import scan as scan_patterns
     from octbot.oct.engine import BScan, OctEngine
     from octbot.oct.processing import Processor, RollingBackground
     from octbot.oct.service import volume_images
+    from octbot.oct.spoil import tracker_for
     from octbot.oct.volume import Volume
 
     oc = cfg.oct
@@ -74,7 +78,8 @@ def _child(
         send(("volume", volume_images(v, oc)))
 
     digitizer, on_geometry = make_digitizer(cfg)
-    engine = OctEngine(oc, digitizer, on_bscan=on_bscan, on_volume=on_volume)
+    spoil = tracker_for(oc, cfg.behaviour) if rescan else None
+    engine = OctEngine(oc, digitizer, on_bscan=on_bscan, on_volume=on_volume, spoil=spoil)
     # Compile the processing kernels before saying "ready": the parent starts its control loop
     # only then, so compilation (seconds on a cold cache, GIL held) is never inside a run.
     Processor(oc, RollingBackground(oc.samples_per_ascan, oc.background_bscans)).warm_up()
@@ -97,6 +102,8 @@ def _child(
                     engine.live()
                 else:
                     engine.pause()
+            elif kind == "status" and spoil is not None:
+                spoil.update(msg[1], msg[2], msg[3])
             elif kind == "acquire":
                 engine.acquire_volume(scan_patterns.raster(oc))
             elif kind == "stop":
@@ -143,6 +150,7 @@ class OctProcess:
         *,
         live: bool = True,
         realtime: bool = False,
+        rescan: bool = False,
     ) -> None:
         self.cfg = cfg
         # the pipe threads take the GIL (pickles): under SCHED_FIFO (DAEMON_PRIORITY) where
@@ -150,6 +158,9 @@ class OctProcess:
         self._realtime = realtime
         self.state = state
         self._live_on_start = live
+        # the control status's state changes go to the child (`_on_status`): it re-scans
+        self.rescan = rescan
+        self._status_last: tuple[str, bool] | None = None
         ctx = mp.get_context("spawn")  # a clean interpreter: no inherited threads or locks
         self._geom_parent, geom_child = ctx.Pipe()
         # child → parent one way, an OS pipe of 1 MiB (Linux): a whole B-scan (0.7 MB) is written
@@ -158,7 +169,7 @@ class OctProcess:
         self._out_parent, out_child = ctx.Pipe(duplex=False)
         _widen_pipe(self._out_parent.fileno())
         self._proc = ctx.Process(
-            target=_child, args=(cfg, make_digitizer, geom_child, out_child),
+            target=_child, args=(cfg, make_digitizer, geom_child, out_child, rescan),
             name="octbot-oct", daemon=True,
         )
         self._child_ends = (geom_child, out_child)
@@ -199,8 +210,23 @@ class OctProcess:
             raise RuntimeError(f"the OCT process did not start within {READY_TIMEOUT_S:.0f} s")
         if self._live_on_start:
             self._send(("live", True))
+        if self.rescan:
+            latest = self.state.control.subscribe(self._on_status)
+            if latest is not None:
+                self._on_status(latest)
+
+    def _on_status(self, stamped: Stamped[ControlStatus]) -> None:
+        """Every control status (the loop's thread, under the slot's lock): only a change of
+        state is sent (a few per blink), through the sender thread (never blocks)."""
+        s = stamped.sample
+        key = (s.state, s.withdrawal is not None)
+        if key != self._status_last:
+            self._status_last = key
+            self._send(("status", s.t_s, *key))
 
     async def close(self) -> None:
+        if self.rescan:
+            self.state.control.subscribe(None)
         self._send(("stop",))
         with self._outbox_cond:
             self._closing = True

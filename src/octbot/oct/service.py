@@ -20,8 +20,9 @@ from octbot.oct.config import OctConfig
 from octbot.oct.engine import BScan, OctEngine, RawSource
 from octbot.oct.metrics import volume_metrics
 from octbot.oct.processing import Processor, RollingBackground
+from octbot.oct.spoil import SpoilTracker
 from octbot.oct.volume import Volume
-from octbot.state import BScanImage, SharedState, VolumeImages
+from octbot.state import BScanImage, ControlStatus, SharedState, Stamped, VolumeImages
 
 log = logging.getLogger("octbot.oct")
 
@@ -65,6 +66,8 @@ def volume_images(v: Volume, cfg: OctConfig) -> VolumeImages:
             "pupil_diameter_mm": m.pupil.diameter_mm,
             "brightness_u8": m.brightness_u8,
             "missing_bscans": float(v.missing),
+            "reacquired_bscans": float(len(v.reacquired)),  # re-scans made (oct/spoil.py)
+            "abandoned": float(v.abandoned is not None),
         },
     )
 
@@ -74,7 +77,8 @@ class OctService:
 
     def __init__(self, cfg: OctConfig, source: RawSource, state: SharedState, *,
                  live: bool = True, ready: Callable[[], bool] | None = None,
-                 axial: tuple[float, float] | None = None) -> None:
+                 axial: tuple[float, float] | None = None,
+                 spoil: SpoilTracker | None = None) -> None:
         self.cfg = cfg
         self.state = state
         # (working distance, stage neutral) mm: the live cross's apex into state.apex
@@ -82,7 +86,10 @@ class OctService:
         self._live_on_start = live
         self._ready = ready  # e.g. the simulated digitizer has its first geometry
         self._loop: asyncio.AbstractEventLoop | None = None
-        self.engine = OctEngine(cfg, source, on_bscan=self._on_bscan, on_volume=self._on_volume)
+        # fed from the control status (`_on_status`): the engine re-scans spoiled B-scans
+        self.spoil = spoil
+        self.engine = OctEngine(cfg, source, on_bscan=self._on_bscan, on_volume=self._on_volume,
+                                spoil=spoil)
         self._volume_futures: list[Future[Volume]] = []
 
     # ---------------------------------------------------------------------- worker threads
@@ -113,6 +120,13 @@ class OctService:
         assert self.apex is not None and self._loop is not None
         self.apex.publish(self._loop, *item)
 
+    def _on_status(self, stamped: Stamped[ControlStatus]) -> None:
+        """Every control status (the loop's thread, under the slot's lock): the tracker only
+        takes its lock and records on a change of state."""
+        s = stamped.sample
+        assert self.spoil is not None
+        self.spoil.update(s.t_s, s.state, s.withdrawal is not None)
+
     def _now(self) -> float:
         return self._loop.time() if self._loop is not None else 0.0
 
@@ -137,6 +151,10 @@ class OctService:
         h = state.device(self.name)
         while self._ready is not None and not self._ready():
             await asyncio.sleep(0.01)
+        if self.spoil is not None:
+            latest = state.control.subscribe(self._on_status)
+            if latest is not None:
+                self._on_status(latest)
         self.engine.start()
         if self._live_on_start:
             self.engine.live()
@@ -152,6 +170,8 @@ class OctService:
                     h.last_error = self.engine.last_error
                     log.error("OCT acquisition error: %s", self.engine.last_error)
         finally:
+            if self.spoil is not None:
+                state.control.subscribe(None)
             await asyncio.to_thread(self.engine.stop)
 
     # ---------------------------------------------------------------------------- commands

@@ -33,6 +33,12 @@ class Volume:
     received: NDArray[np.bool_]  # (B-scans,) False where the B-scan was dropped
     pixel_mm: float
     extent_mm: tuple[float, float]  # (width along y, height along z)
+    # the B-scans acquired again (oct/spoil.py), in the order made (an index may repeat: a re-scan
+    # spoiled too); their rows hold the last re-scan's data, `offsets_mm` its aiming
+    reacquired: tuple[int, ...] = ()
+    # why the volume was given up (the controller withdrew; re-scans past the limit): its rows
+    # then hold what was acquired, spoiled ones included, and it is not `complete`
+    abandoned: str | None = None
 
     @property
     def missing(self) -> int:
@@ -40,14 +46,16 @@ class Volume:
 
     @property
     def complete(self) -> bool:
-        return bool(self.received.all())
+        return bool(self.received.all()) and self.abandoned is None
 
 
 class VolumeAssembler:
-    """Collects the B-scans of one volume (in any order, from several worker threads)."""
+    """Collects the B-scans of one volume (in any order, from several worker threads). Unless
+    `sealed`, it is finished only once `seal()` says no more B-scans will come (the engine's
+    re-scans) and every one is accounted for."""
 
     def __init__(self, volume_id: int, bscans: int, ascans: int, pixels: int, pixel_mm: float,
-                 extent_mm: tuple[float, float]) -> None:
+                 extent_mm: tuple[float, float], *, sealed: bool = True) -> None:
         self.volume_id = volume_id
         self.data = np.zeros((bscans, ascans, pixels), dtype=np.uint8)
         self.mip = np.zeros((bscans, ascans), dtype=np.uint8)
@@ -58,7 +66,32 @@ class VolumeAssembler:
         self.t_end = -np.inf
         self.pixel_mm = pixel_mm
         self.extent_mm = extent_mm
+        self.sealed = sealed
+        self.reacquired: list[int] = []
+        self.abandoned: str | None = None
         self._lock = threading.Lock()
+
+    def _done(self) -> bool:
+        return self.sealed and bool(self.accounted.all())
+
+    def accounted_for(self, index: int | None = None) -> bool:
+        """Whether B-scan `index` (None: every one) has been processed or dropped."""
+        with self._lock:
+            return bool(self.accounted.all() if index is None else self.accounted[index])
+
+    def reopen(self, index: int) -> None:
+        """B-scan `index` is acquired again: pending until the re-scan is processed or dropped
+        (its rows are overwritten in place, so the caller waits for `accounted_for(index)`)."""
+        with self._lock:
+            self.accounted[index] = False
+            self.reacquired.append(index)
+
+    def seal(self, abandoned: str | None = None) -> bool:
+        """No more B-scans will come; True if the volume is now finished."""
+        with self._lock:
+            self.sealed = True
+            self.abandoned = abandoned
+            return self._done()
 
     def slot(self, index: int) -> NDArray[np.uint8]:
         """The preallocated rows that B-scan `index` is processed into (no copy)."""
@@ -75,17 +108,18 @@ class VolumeAssembler:
             self.accounted[index] = True
             self.t_start = min(self.t_start, t_s)
             self.t_end = max(self.t_end, t_s)
-            return bool(self.accounted.all())
+            return self._done()
 
     def drop(self, index: int) -> bool:
         with self._lock:
             self.accounted[index] = True
-            return bool(self.accounted.all())
+            self.received[index] = False  # a dropped re-scan: its rows hold a spoiled B-scan
+            return self._done()
 
     def result(self) -> Volume:
         with self._lock:
             return Volume(
                 self.volume_id, self.data, self.mip.copy(), float(self.t_start),
                 float(self.t_end), self.offsets.copy(), self.received.copy(), self.pixel_mm,
-                self.extent_mm,
+                self.extent_mm, tuple(self.reacquired), self.abandoned,
             )
