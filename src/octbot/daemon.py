@@ -166,8 +166,8 @@ def _build_oct(cfg: Config, clock: Clock, state: SharedState, rig: Rig,
     # issue 14 item 3: the engine re-acquires the B-scans a blink spoils where `[behaviour]`
     # applies to the mode (the paper's modes: one pass, volumes as before)
     rescan = cfg.behaviour.applies(cfg.control.mode)
-    spoil = None
-    if rescan:
+    spoil = None  # the engine's own, in this process (in its own, the child makes it)
+    if rescan and not cfg.daemon.oct_process:
         from octbot.oct.spoil import tracker_for
 
         spoil = tracker_for(cfg.oct, cfg.behaviour)
