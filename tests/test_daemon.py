@@ -184,3 +184,19 @@ def test_a_failing_recorder_hook_stops_the_recording_not_the_rig(cfg: config.Con
     assert tap is None and hook is None
     assert cycles >= 120 and samples >= 100  # 0.5 s: 125 cycles, 125 EGM samples at 250 Hz
     assert step_errors == 0
+
+
+def test_a_slot_takes_one_subscriber_and_refuses_a_second() -> None:
+    # the recorder subscribes to `robot`, the OCT engine's re-scans to `control`: a second
+    # subscriber on one slot would silently starve the first, so it is refused
+    from octbot.state import Slot
+
+    seen: list[int] = []
+    slot: Slot[int] = Slot("x")
+    slot.subscribe(lambda st: seen.append(st.sample))
+    with pytest.raises(RuntimeError, match="already has a subscriber"):
+        slot.subscribe(lambda st: None)
+    slot.put(7, 0.0)
+    assert seen == [7]
+    slot.subscribe(None)
+    slot.subscribe(lambda st: None)  # after unsubscribing, another may take it

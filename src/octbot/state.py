@@ -190,8 +190,11 @@ class Slot(Generic[S]):
     def subscribe(self, hook: Callable[[Stamped[S]], None] | None) -> Stamped[S] | None:
         """Call `hook` (cheap, thread-safe: it runs on the putting thread, under the slot's lock)
         with every sample put from now on; None unsubscribes. Returns the latest sample, read
-        in the same step, so a subscriber misses none and sees none twice."""
+        in the same step, so a subscriber misses none and sees none twice. A slot has one
+        subscriber: a second one is an error, not a silent replacement of the first."""
         with self._lock:
+            if hook is not None and self._on_put is not None and self._on_put != hook:
+                raise RuntimeError("this slot already has a subscriber")
             self._on_put = hook
             return self.latest
 
