@@ -95,7 +95,9 @@ def runs_plot(
         ax2.axhline(1000, color="r", ls=":", lw=1, label="1 mm (usable offset)")
         ts = starts if isinstance(starts, list) else ([starts] if starts is not None else [])
         for t0 in ts:
-            ax2.axvspan(t0, t0 + vol_s, color="b", alpha=0.08)
+            # grey: not to be read as a state (BlinkHold's band is light blue)
+            ax2.axvspan(t0, t0 + vol_s, facecolor="0.55", alpha=0.18, lw=0,
+                        label="volume" if t0 == ts[0] else None)
         ax2.set_ylabel("error (µm)")
         ax2.legend(loc="best", fontsize=7)
     for ax in axes[-1]:
