@@ -46,6 +46,24 @@ def test_the_repo_config_file_is_the_packaged_one() -> None:
                                source=from_file.source) == from_file
 
 
+def test_a_whole_copy_of_sim_toml_is_said_to_leave_the_oct_uncalibrated(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # sim.toml's own [oct] processing keys are identity; the built-in rig reads its calibration
+    # over them, which a whole copy given with --config undoes: said, not refused
+    repo = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
+    with caplog.at_level("WARNING", logger="octbot.config"):
+        cfg = config.load(repo)
+    assert cfg.oct.dispersion_c2_rad == 0.0
+    assert any("OCT is uncalibrated" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    partial = tmp_path / "p.toml"
+    partial.write_text("[sim.oct_apex]\nevery_n_bscans = 2\n")
+    with caplog.at_level("WARNING", logger="octbot.config"):
+        cfg = config.load(partial)
+        config.load()
+    assert cfg.oct.dispersion_c2_rad != 0.0 and not caplog.records
+
+
 def test_partial_file_overrides_only_its_keys(tmp_path: Path) -> None:
     f = tmp_path / "c.toml"
     f.write_text('[control]\nkp = 0.25\nmode = "eye"\n[sim.robot]\nlag_ms = 80\n')

@@ -12,6 +12,7 @@ refused by name before it is parsed.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import stat
 import tomllib
@@ -21,6 +22,8 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
+
+log = logging.getLogger("octbot.config")
 
 Vec3 = tuple[float, float, float]
 # The paper's three modes (§III: "eye", "pupil", "pupil+aiming", exactly as it defines them: in
@@ -1626,6 +1629,24 @@ def from_dict(data: dict[str, Any], source: str = "<built-in>") -> Config:
     return cfg
 
 
+# the OCT processing keys an uncalibrated rig has: no k-linearization correction, no dispersion
+# compensation (sim.toml's own; the built-in rig reads its calibration over them)
+_IDENTITY_PROCESSING = {"klin_coeffs": [0.0, 1.0], "dispersion_c2_rad": 0.0,
+                        "dispersion_c3_rad": 0.0}
+
+
+def _warn_uncalibrated(user: dict[str, Any], source: str) -> None:
+    """A file that sets the OCT processing keys back to identity (a whole copy of sim.toml does)
+    gets an uncalibrated OCT: B-scans ≈ 10× blurred (README, issue 12). Deliberate for the
+    calibration's own runs, a trap otherwise, so it is said, not refused."""
+    o = user.get("oct", {})
+    if o and all(o.get(k) == v for k, v in _IDENTITY_PROCESSING.items()):
+        log.warning(
+            "%s sets [oct] klin_coeffs, dispersion_c2_rad and dispersion_c3_rad to identity: the "
+            "OCT is uncalibrated (the built-in rig's calibration is configs/sim-oct-calibration."
+            "toml; `octbot calibrate oct --write FILE` makes one)", source)
+
+
 def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """The built-in simulated rig, with the file at `path` (if any) and `overrides` laid over it."""
     data = builtin_toml()
@@ -1636,6 +1657,7 @@ def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None
         source = str(path)
         _check_keys(Config, user, "", source)
         data = _merge(data, user)
+        _warn_uncalibrated(user, source)
     if overrides:
         _check_keys(Config, overrides, "", "<overrides>")
         data = _merge(data, overrides)
