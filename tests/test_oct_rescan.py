@@ -6,7 +6,6 @@ b × the B-scan period, so the times are exact."""
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 
 import numpy as np
@@ -153,6 +152,47 @@ def test_the_rescan_queue_only_rescans_spoiled_slots_and_stops_at_its_limit(
     assert all(k in q.order or k in q.queue for k in np.flatnonzero(spoiled))
 
 
+class FailingSource(LidSource):
+    """The card fails at its `fail_at`-th read (0-based) of the run."""
+
+    def __init__(self, fail_at: int) -> None:
+        super().__init__([])
+        self.fail_at = fail_at
+
+    def read(self, pattern: ScanPattern, index: int, t_s: float, *,
+             volume_id: int | None = None) -> RawBscan:
+        if len(self.reads) == self.fail_at:
+            self.reads.append((index, t_s))
+            raise OSError("card lost")
+        return super().read(pattern, index, t_s, volume_id=volume_id)
+
+
+@pytest.mark.parametrize("with_tracker", [True, False], ids=["tracker", "no-tracker"])
+def test_a_card_that_fails_mid_volume_abandons_it_instead_of_hanging(with_tracker: bool) -> None:
+    # the 6th read raises: the volume is delivered, flagged, its B-scans 5.. missing, the error
+    # counted; before, its future never resolved (the volume waited on B-scans that never came)
+    tracker = _tracker([]) if with_tracker else None
+    with OctEngine(CFG, FailingSource(5), now=lambda: 0.0, pace=False, spoil=tracker) as eng:
+        vol = eng.acquire_volume(RASTER).result(timeout=60)
+        assert eng.drain(10.0)
+        errors = eng.stats()["errors"]
+    assert vol.abandoned is not None and "card lost" in vol.abandoned and not vol.complete
+    assert vol.received.tolist() == [True] * 5 + [False] * (RASTER.bscans - 5)
+    assert errors == 1
+
+
+def test_a_card_that_fails_in_a_rescan_abandons_the_volume_with_its_first_pass() -> None:
+    # a blink over slots 5–6 queues re-scans of 3..6; the first re-scan read (the 17th) fails
+    source = FailingSource(RASTER.bscans)
+    with OctEngine(CFG, source, now=lambda: 0.0, pace=False,
+                   spoil=_tracker([(5, 7)])) as eng:
+        vol = eng.acquire_volume(RASTER).result(timeout=60)
+        assert eng.drain(10.0)
+    assert vol.abandoned is not None and "card lost" in vol.abandoned
+    assert vol.received.all()  # every row has its first pass's data
+    assert vol.reacquired == (3,)  # the re-scan that was under way when the card failed
+
+
 def test_the_tracker_keeps_bounded_memory():
     tr = SpoilTracker(MARGIN, 1.0, keep_s=1.0)
     for i in range(1000):
@@ -169,7 +209,7 @@ def test_the_tracker_keeps_bounded_memory():
 def test_a_forced_blink_hold_is_rescanned_in_the_daemon(cfg: config.Config, process: bool) -> None:
     # our mode with the behaviour on; a BlinkHold status forced during the volume reaches the
     # engine (a pipe message to the child, or the tracker on the loop's thread) and is re-scanned
-    c = config.replace(cfg, oct={"bscans_per_volume": 32, "ascans_per_bscan": 128,
+    c = config.replace(cfg, oct={"bscans_per_volume": 64, "ascans_per_bscan": 128,
                                  "queue_bscans": 64},
                        control={"mode": "pupil+aiming+compensated"},
                        behaviour={"compensated": True},
@@ -182,7 +222,12 @@ def test_a_forced_blink_hold_is_rescanned_in_the_daemon(cfg: config.Config, proc
 
         await wait_for_async(tracking, 30.0, "alignment")
         d.command("acquire")
-        await asyncio.sleep(0.05)  # into the volume's first pass
+
+        def first_pass() -> bool:  # the volume's B-scans are coming in: its first pass is on
+            b = d.state.bscan.get()
+            return b is not None and b.kind == "raster"
+
+        await wait_for_async(first_pass, 20.0, "the volume's first B-scan")
         latest = d.state.control.latest
         assert latest is not None
         forced = dataclasses.replace(latest.sample, t_s=d.clock.now(), state="BlinkHold")

@@ -504,8 +504,8 @@ class Controller:
         a = c.period_s / (c.predictive_robot_velocity_tau_s + c.period_s)
         self._robot_velocity = self._robot_velocity + a * (vel - self._robot_velocity)
         sp = pos + self._robot_velocity * self._robot_lead_s - self._standoff
-        # eased toward the patient (control/axial_follow.py): the reference arm cannot reverse
-        # as fast as the robot catches up a pursuit's onset
+        # eased, both ways (control/axial_follow.py): the reference arm cannot reverse as fast
+        # as the robot catches up a pursuit's onset; the stand-off stays the supervisor's
         # (restarted where the last cycle did not ease: another state's setpoint came between)
         last = self._robot_axial_mm
         prev = last[1] if last is not None and t_s - last[0] <= 1.5 * c.period_s else None

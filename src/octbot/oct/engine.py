@@ -31,7 +31,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
@@ -416,13 +416,25 @@ class OctEngine:
                 return
             if not self.pace:
                 self._wait_for_room()
-            self._read_volume_bscan(vid, pattern, b, t)
+            self._read_volume_bscan(vid, pattern, b, t, never_coming=range(b, pattern.bscans))
         if self.spoil is not None:
             self._rescan(vid, pattern, t0, t0 + pattern.bscans * pattern.bscan_period_s)
 
-    def _read_volume_bscan(self, vid: int, pattern: ScanPattern, index: int, t_s: float) -> None:
+    def _read_volume_bscan(self, vid: int, pattern: ScanPattern, index: int, t_s: float, *,
+                           never_coming: Iterable[int]) -> None:
+        """Read and submit one B-scan of volume `vid`. Should the source raise, the B-scans
+        `never_coming` will not: the volume is abandoned (delivered, flagged, once those in
+        flight are processed) before the error goes on to the acquisition loop, so that no
+        volume waits forever on a failed card."""
         assert self.source is not None
-        raw = self.source.read(pattern, index, t_s, volume_id=vid)
+        try:
+            raw = self.source.read(pattern, index, t_s, volume_id=vid)
+        except Exception as exc:
+            asm = self._volumes.get(vid)
+            if asm is not None and asm.abandon(f"acquisition failed: {type(exc).__name__}: {exc}",
+                                               never_coming):
+                self._finish_volume(vid)
+            raise
         if raw.volume_id != vid:  # a source that ignores volume ids
             raw = RawBscan(raw.data, raw.t_s, raw.pattern, raw.index, raw.offset_mm, vid,
                            pattern.bscans, raw.meta)
@@ -466,7 +478,7 @@ class OctEngine:
             if not self.pace:
                 self._wait_for_room()
             asm.reopen(k)
-            self._read_volume_bscan(vid, pattern, k, t)
+            self._read_volume_bscan(vid, pattern, k, t, never_coming=(k,))
             with self._cond:
                 self._counts["rescans"] += 1
             if self.pace and not self._wait_until(t + bs + STATUS_LAG_S):

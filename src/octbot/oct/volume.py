@@ -8,6 +8,7 @@ z, columns are y, as the raster is laid out in `oct.scan.raster`.
 from __future__ import annotations
 
 import threading
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,17 @@ class VolumeAssembler:
         with self._lock:
             self.sealed = True
             self.abandoned = abandoned
+            return self._done()
+
+    def abandon(self, reason: str, never_coming: Iterable[int]) -> bool:
+        """The acquisition failed: the B-scans `never_coming` will not arrive (counted as dropped
+        where never received), no more will come. True if the volume is now finished (the ones
+        in flight still finish it as they are processed)."""
+        with self._lock:
+            for i in never_coming:
+                self.accounted[i] = True
+            self.sealed = True
+            self.abandoned = reason
             return self._done()
 
     def slot(self, index: int) -> NDArray[np.uint8]:

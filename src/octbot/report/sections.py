@@ -183,18 +183,19 @@ def step(ctx: Context) -> str:
     png = figures.step_overlay(traces, f"Fig. 8: step response, every mode ({ctx.main} plant)")
     if png is not None:
         body += img(png, "every mode's step response")
-    body += _errors(ctx, "step")
-    body += _per_mode_pngs(ctx, "step", "step.png")
-    return body
+    return body + _tail(ctx, "step")
 
 
-def _per_mode_pngs(ctx: Context, experiment: str, name: str) -> str:
+def _tail(ctx: Context, experiment: str) -> str:
+    """An experiment section's end: its failed runs, then each mode's own plot (the runner's
+    `<experiment>.png`) in a grid."""
     figs = []
     for mode in ctx.modes:
         if ctx.metrics(ctx.main, experiment, mode) is not None:
-            p = ctx.folder(ctx.main, experiment, mode) / name
+            p = ctx.folder(ctx.main, experiment, mode) / f"{experiment}.png"
             figs.append(figure(img_file(p, f"{experiment} {mode}"), f"{experiment}, {mode}"))
-    return f'<div class="grid">{"".join(figs)}</div>' if figs else ""
+    grid = f'<div class="grid">{"".join(figs)}</div>' if figs else ""
+    return _errors(ctx, experiment) + grid
 
 
 # -------------------------------------------------------------------------------------- sweep
@@ -212,9 +213,7 @@ def sweep(ctx: Context) -> str:
     png = figures.bode_overlay(sweeps, f"sensitivity |S(f)|, every mode ({ctx.main} plant)")
     if png is not None:
         body += img(png, "every mode's |S(f)|")
-    body += _errors(ctx, "sweep")
-    body += _per_mode_pngs(ctx, "sweep", "sweep.png")
-    return body
+    return body + _tail(ctx, "sweep")
 
 
 # ------------------------------------------------------------------------------------ volumes
@@ -242,7 +241,7 @@ def pursuit(ctx: Context) -> str:
                  left=2)
     body += (f'<p class="note">The best volume of each run (SPEC §4 scores); paper column: '
              f"{esc(PAPER_CITE)}.</p>")
-    return body + _errors(ctx, "pursuit") + _per_mode_pngs(ctx, "pursuit", "pursuit.png")
+    return body + _tail(ctx, "pursuit")
 
 
 def physiologic(ctx: Context) -> str:
@@ -256,8 +255,7 @@ def physiologic(ctx: Context) -> str:
     body = table(["plant", "mode", "aligned_at_s", "volumes", *VOLUME_COLS, "paper"], rows,
                  left=2)
     body += f'<p class="note">The best volume; paper column: {esc(PAPER_CITE)}.</p>'
-    return body + _errors(ctx, "physiologic") + _per_mode_pngs(ctx, "physiologic",
-                                                               "physiologic.png")
+    return body + _tail(ctx, "physiologic")
 
 
 def alignment(ctx: Context) -> str:
@@ -274,7 +272,7 @@ def alignment(ctx: Context) -> str:
     body = table(["plant", "mode", "position", "offset_mm", "time_to_align_s", "total_s",
                   "lateral_offset_um", "usable", "paper"], rows, left=2)
     body += f'<p class="note">Paper column: {esc(PAPER_CITE)}.</p>'
-    return body + _errors(ctx, "alignment") + _per_mode_pngs(ctx, "alignment", "alignment.png")
+    return body + _tail(ctx, "alignment")
 
 
 def startle(ctx: Context) -> str:
@@ -286,7 +284,7 @@ def startle(ctx: Context) -> str:
     for v, mode, m in ctx.each("startle"):
         rows.append([v, mode, *(m.get(k) for k in cols)])
     body = table(["plant", "mode", *cols], rows, left=2)
-    return body + _errors(ctx, "startle") + _per_mode_pngs(ctx, "startle", "startle.png")
+    return body + _tail(ctx, "startle")
 
 
 def oct_images(ctx: Context) -> str:
@@ -357,7 +355,7 @@ def behaviour(ctx: Context) -> str:
     body += f"<h3>Events ({esc(ctx.main)} plant)</h3>"
     body += table(["mode", "event", "t_s", "duration_s", "outcome", "states", "time_lost_s"],
                   events, left=2)
-    return body + _errors(ctx, "behaviour") + _per_mode_pngs(ctx, "behaviour", "behaviour.png")
+    return body + _tail(ctx, "behaviour")
 
 
 # ------------------------------------------------------------------------- axial accuracy
